@@ -1,0 +1,1 @@
+"""What the package build runs: generate and compile the bundled models' kernels."""

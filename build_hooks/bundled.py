@@ -1,0 +1,58 @@
+"""Build hook: generate the kernels of every model in ``cellml_models/models.toml``.
+
+Called from ``setup.py``'s ``build_ext`` with the source tree's generator
+(loaded as ``myoforge.codegen`` from ``codegen/``), so the package build and
+on-demand compilation print exactly the same code.  Generated files go to the
+build tree, never into the source tree.
+"""
+from __future__ import annotations
+
+import importlib.util
+import sys
+import tomllib
+import types
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def load_codegen():
+    """Import ``codegen/`` as ``myoforge.codegen`` without installing the package."""
+    if "myoforge.codegen" in sys.modules:
+        return sys.modules["myoforge.codegen"]
+    if "myoforge" not in sys.modules:
+        pkg = types.ModuleType("myoforge")
+        pkg.__path__ = []
+        sys.modules["myoforge"] = pkg
+    spec = importlib.util.spec_from_file_location(
+        "myoforge.codegen", ROOT / "codegen" / "__init__.py",
+        submodule_search_locations=[str(ROOT / "codegen")],
+    )
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["myoforge.codegen"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def bundled_models() -> dict:
+    with open(ROOT / "cellml_models" / "models.toml", "rb") as f:
+        return tomllib.load(f)
+
+
+def generate_bundled(out_dir: Path) -> list[tuple[str, list[str]]]:
+    """Write sources for each bundled model; return [(extension name, sources)]."""
+    codegen = load_codegen()
+    out = []
+    for name, spec in bundled_models().items():
+        folder = Path(out_dir) / name
+        stamp = folder / "stamp.txt"
+        src_file = ROOT / "cellml_models" / spec["file"]
+        key = codegen.build.cache_key([src_file], {k: spec.get(k, []) for k in ("inputs", "parameters", "outputs")})
+        if not (stamp.exists() and stamp.read_text() == key):
+            print(f"myoforge build hook: generating kernels for {name} from {spec['file']}", flush=True)
+            src = codegen.generate(src_file, spec.get("inputs", []), spec.get("parameters", []),
+                                   spec.get("outputs", []), module_name=name)
+            src.write(folder)
+            stamp.write_text(key)
+        out.append((f"myoforge.models.{name}", [str(folder / f"{name}.pyx"), str(folder / f"{name}_kernel.c")]))
+    return out

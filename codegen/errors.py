@@ -1,0 +1,74 @@
+"""All exception classes of :mod:`myoforge.codegen`.
+
+Each class lists the usual causes in its docstring, so a user who sees the
+name knows where to look.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+class CodegenError(Exception):
+    """Base class of every error raised by the code generator."""
+
+
+@dataclass(frozen=True)
+class Issue:
+    """One diagnostic about a model: level, where, and what to do about it."""
+
+    level: str  # "error" or "warning"
+    message: str
+    file: str = ""
+    component: str = ""
+    variable: str = ""
+    line: int | None = None
+
+    def __str__(self) -> str:
+        where = self.file or "<model>"
+        if self.line:
+            where += f":{self.line}"
+        if self.component:
+            where += f": component '{self.component}'"
+        if self.variable:
+            where += f", variable '{self.variable}'"
+        return f"{self.level}: {where}: {self.message}"
+
+
+class CellMLError(CodegenError):
+    """The CellML model cannot be turned into kernels.
+
+    Likely causes: the file is missing or not XML; it is not CellML; an
+    imported file is absent; a variable is used in an ODE but has no initial
+    value; the model is over- or under-constrained; a variable named as an
+    input, parameter or output does not exist.  The message lists every issue
+    with file, component and variable.
+    """
+
+    def __init__(self, summary: str, issues: list[Issue] | tuple[Issue, ...] = ()):
+        self.summary = summary
+        self.issues = tuple(issues)
+        lines = [summary] + ["  " + str(i) for i in self.issues]
+        super().__init__("\n".join(lines))
+
+
+class UnsupportedModelError(CellMLError):
+    """The model is valid CellML but of a kind this generator does not handle.
+
+    Likely causes: the analyser classified it as DAE or NLA (algebraic loops),
+    or it uses a MathML construct without a C translation.
+    """
+
+
+class CompileError(CodegenError):
+    """The C compiler or Cython failed on generated code.
+
+    Likely causes: no C compiler on PATH, Python headers missing, or a bug in
+    the generator.  ``command`` and ``output`` carry what was run and what it
+    printed.
+    """
+
+    def __init__(self, message: str, command: list[str] | str = "", output: str = ""):
+        self.command = command
+        self.output = output
+        cmd = command if isinstance(command, str) else " ".join(command)
+        super().__init__(f"{message}\ncommand: {cmd}\noutput:\n{output}")

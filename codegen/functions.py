@@ -1,0 +1,83 @@
+"""Sympy functions of the IR that have no sympy equivalent we can use.
+
+- :class:`IfElse` replaces ``sympy.Piecewise``: Piecewise canonicalises its
+  conditions on every construction (``cond_i & ~cond_<i``), which turned the
+  Shorten model's 9-pulse stimulus into a condition of ~100 kB and made
+  substitution take minutes.  ``IfElse(c, a, b)`` is a plain ternary.
+- :class:`ZOverExpm1` is ``z/(exp(z) - 1)``, finite and smooth at ``z = 0``
+  (value 1); :class:`DZOverExpm1` is its derivative (value -1/2 at 0).  The
+  singularity pass rewrites Hodgkin-Huxley/GHK removable singularities into
+  them; the C printer maps them to helpers in the kernel preamble.
+"""
+from __future__ import annotations
+
+import sympy as sp
+
+
+class IfElse(sp.Function):
+    """``a if c else b``; ``c`` is a sympy relational or boolean."""
+
+    nargs = 3
+
+    @classmethod
+    def eval(cls, c, a, b):
+        if c is sp.true:
+            return a
+        if c is sp.false:
+            return b
+        if a == b:
+            return a
+        return None
+
+    def _eval_derivative(self, s):
+        c, a, b = self.args
+        return IfElse(c, sp.diff(a, s), sp.diff(b, s))
+
+    def _eval_is_real(self):
+        return self.args[1].is_real and self.args[2].is_real
+
+
+class ZOverExpm1(sp.Function):
+    """``z / (exp(z) - 1)``, continued by 1 at ``z = 0``."""
+
+    nargs = 1
+
+    @classmethod
+    def eval(cls, z):
+        if z.is_zero:
+            return sp.Integer(1)
+        if z.is_Number:
+            return z / sp.expm1(z) if hasattr(sp, "expm1") else z / (sp.exp(z) - 1)
+        return None
+
+    def fdiff(self, argindex=1):
+        return DZOverExpm1(self.args[0])
+
+    def _eval_evalf(self, prec):
+        z = self.args[0]._eval_evalf(prec)
+        if z is None:
+            return None
+        return (z / (sp.exp(z) - 1))._eval_evalf(prec) if z != 0 else sp.Float(1, prec)
+
+    def _eval_is_real(self):
+        return self.args[0].is_real
+
+
+class DZOverExpm1(sp.Function):
+    """Derivative of :class:`ZOverExpm1`: ``(exp(z)-1 - z exp(z)) / (exp(z)-1)**2``, -1/2 at 0."""
+
+    nargs = 1
+
+    @classmethod
+    def eval(cls, z):
+        if z.is_zero:
+            return sp.Rational(-1, 2)
+        return None
+
+    def fdiff(self, argindex=1):
+        z = sp.Dummy("z")
+        expr = sp.diff((sp.exp(z) - 1 - z * sp.exp(z)) / (sp.exp(z) - 1) ** 2, z)
+        return expr.subs(z, self.args[0])
+
+    def _eval_is_real(self):
+        return self.args[0].is_real

@@ -1,0 +1,149 @@
+"""The sympy intermediate representation of a cell model.
+
+A model is a list of *assignments* (intermediate variables, in dependency
+order), one *rate* expression per state, and metadata.  Every symbol is named
+``component/variable`` and described by a :class:`Var` (units, role, initial
+or default value).  Passes take a :class:`ModelIR` and return a new one; they
+never mutate their input.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import sympy as sp
+
+ROLES = ("voi", "state", "parameter", "input", "output", "algebraic", "constant")
+
+
+@dataclass(frozen=True)
+class Var:
+    """Metadata of one model variable."""
+
+    qname: str
+    units: str
+    role: str
+    value: float | None = None  # initial value (state), default (parameter/input)
+
+    @property
+    def symbol(self) -> sp.Symbol:
+        return sp.Symbol(self.qname, real=True)
+
+    @property
+    def component(self) -> str:
+        return self.qname.rsplit("/", 1)[0]
+
+    @property
+    def name(self) -> str:
+        return self.qname.rsplit("/", 1)[1]
+
+
+@dataclass(frozen=True)
+class Jacobian:
+    """Sparse analytic Jacobian df/dy in CSR order.
+
+    ``derivatives`` are extra assignments (d a_k / d y_j of intermediates by
+    the chain rule); ``values[k]`` is the entry at row ``rows[k]``, column
+    ``cols[k]``; entries are sorted by row, then column.
+    """
+
+    derivatives: tuple[tuple[sp.Symbol, sp.Expr], ...]
+    rows: tuple[int, ...]
+    cols: tuple[int, ...]
+    values: tuple[sp.Expr, ...]
+
+    @property
+    def nnz(self) -> int:
+        return len(self.values)
+
+    def indptr(self, n: int) -> list[int]:
+        ptr = [0] * (n + 1)
+        for r in self.rows:
+            ptr[r + 1] += 1
+        for i in range(n):
+            ptr[i + 1] += ptr[i]
+        return ptr
+
+
+@dataclass(frozen=True)
+class ModelIR:
+    """Everything the printers need to emit kernels for one model."""
+
+    name: str
+    source: str
+    voi: Var
+    states: tuple[Var, ...]
+    parameters: tuple[Var, ...]
+    inputs: tuple[Var, ...]
+    outputs: tuple[Var, ...]
+    assignments: tuple[tuple[sp.Symbol, sp.Expr], ...]
+    rates: tuple[sp.Expr, ...]
+    constants: dict = field(default_factory=dict)  # Symbol -> float, folded by fold_constants
+    variables: dict = field(default_factory=dict)  # Symbol -> Var for every named symbol
+    input_defaults: tuple = ()  # per input: sympy expr in t/parameters (built-in stimulus) or None
+    jacobian: Jacobian | None = None
+    breakpoints: tuple[float, ...] = ()
+    cse: tuple[tuple[sp.Symbol, sp.Expr], ...] | None = None  # joint CSE replacements, if run
+    passes_run: tuple[str, ...] = ()
+
+    def replace(self, **changes) -> "ModelIR":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def state_symbols(self) -> list[sp.Symbol]:
+        return [v.symbol for v in self.states]
+
+    @property
+    def n_states(self) -> int:
+        return len(self.states)
+
+    def assignment_map(self) -> dict:
+        return dict(self.assignments)
+
+
+def dependency_order(assignments, roots) -> list:
+    """Return the assignments needed by ``roots`` (expressions), in order."""
+    defined = {s: i for i, (s, _) in enumerate(assignments)}
+    needed: set[int] = set()
+    stack = []
+    for e in roots:
+        stack.extend(e.free_symbols)
+    while stack:
+        s = stack.pop()
+        i = defined.get(s)
+        if i is None or i in needed:
+            continue
+        needed.add(i)
+        stack.extend(assignments[i][1].free_symbols)
+    return [assignments[i] for i in sorted(needed)]
+
+
+def topological_sort(assignments, label=str) -> list:
+    """Order assignments so each symbol is defined before it is used."""
+    defined = {s: e for s, e in assignments}
+    order: list = []
+    state: dict = {}
+
+    for root, _ in assignments:
+        if root in state:
+            continue
+        stack = [(root, iter(sorted(defined[root].free_symbols & defined.keys(), key=str)))]
+        state[root] = 1
+        while stack:
+            sym, it = stack[-1]
+            nxt = next(it, None)
+            if nxt is None:
+                stack.pop()
+                state[sym] = 2
+                order.append((sym, defined[sym]))
+            elif state.get(nxt) == 1:
+                cycle = [label(s) for s, _ in stack] + [label(nxt)]
+                from .errors import UnsupportedModelError
+
+                raise UnsupportedModelError(
+                    "algebraic loop among variables: " + " -> ".join(cycle)
+                )
+            elif nxt not in state:
+                state[nxt] = 1
+                stack.append((nxt, iter(sorted(defined[nxt].free_symbols & defined.keys(), key=str))))
+    return order

@@ -1,0 +1,278 @@
+"""The C kernel printer: IR -> one C99 source file and its header.
+
+Kernel ABI (``P`` is the module prefix)::
+
+    void P_rhs(double t, const double *y, const double *p, const double *u, double *dydt);
+    void P_jac(double t, const double *y, const double *p, const double *u, double *jv);
+    void P_outputs(double t, const double *y, const double *p, const double *u, double *out);
+    void P_inputs_default(double t, const double *p, double *u);
+    void P_rhs_batch(int n, double t, const double *y, const double *p, const double *u, double *dydt);
+    void P_jac_batch(int n, double t, const double *y, const double *p, const double *u, double *jv);
+    extern const int P_jac_indptr[], P_jac_indices[];
+
+Batch arrays are structure-of-arrays: state ``j`` of cell ``c`` is
+``y[j*n + c]`` (likewise ``p``, ``u``, ``dydt``; Jacobian entry ``k`` is
+``jv[k*n + c]``).  The cell loop carries ``#pragma omp simd`` and the math
+functions are declared with GCC's ``simd`` attribute so gcc vectorises it
+with glibc's libmvec (``-fopenmp-simd -lmvec``).
+"""
+from __future__ import annotations
+
+import re
+
+import sympy as sp
+from sympy.printing.c import C99CodePrinter
+
+from ..functions import DZOverExpm1, IfElse, ZOverExpm1
+
+PREAMBLE = r"""
+#include <math.h>
+
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(MYOFORGE_SIMD_MATH)
+/* glibc's libmvec provides vector variants of these; declaring them here lets
+   gcc vectorise the batch loops without -ffast-math. */
+__attribute__((simd("notinbranch"))) double exp(double);
+__attribute__((simd("notinbranch"))) double log(double);
+__attribute__((simd("notinbranch"))) double pow(double, double);
+__attribute__((simd("notinbranch"))) double sin(double);
+__attribute__((simd("notinbranch"))) double cos(double);
+#endif
+
+#ifndef MF_HELPERS
+#define MF_HELPERS
+/* z/(exp(z)-1), continued by 1 at z = 0 (Hodgkin-Huxley / GHK singularities). */
+#pragma omp declare simd notinbranch
+static inline double mf_zexpm1(double z)
+{
+    if (fabs(z) < 1e-5) return 1.0 - 0.5*z + z*z/12.0;
+    return z/expm1(z);
+}
+/* d/dz of z/(exp(z)-1), -1/2 at z = 0. */
+#pragma omp declare simd notinbranch
+static inline double mf_dzexpm1(double z)
+{
+    if (fabs(z) < 1e-3) return -0.5 + z/6.0 - z*z*z/180.0;
+    double s = z/expm1(z);
+    double q = z > 0.0 ? 1.0/(-expm1(-z)) : exp(z)/expm1(z);  /* exp(z)/(exp(z)-1) without overflow */
+    return s*(1.0/z - q);
+}
+#endif
+"""
+
+
+def c_identifier(name: str, taken: set) -> str:
+    """A C identifier derived from ``name``, unique within ``taken`` (which it updates)."""
+    base = "v_" + re.sub(r"[^A-Za-z0-9_]", "_", name.encode("ascii", "replace").decode("ascii"))
+    base = re.sub(r"_+", "_", base)[:60]
+    ident, k = base, 1
+    while ident in taken:
+        ident = f"{base}_{k}"
+        k += 1
+    taken.add(ident)
+    return ident
+
+
+def comment_safe(text: str) -> str:
+    """Text that can stand inside a C block comment."""
+    return re.sub(r"[^A-Za-z0-9_./ \[\]-]", "?", text).replace("*/", "?/")
+
+
+class CKernelPrinter(C99CodePrinter):
+    """C99 printer with symbol mapping and the IR's own functions."""
+
+    def __init__(self, symbol_map: dict, settings=None):
+        super().__init__(settings or {"strict": True})
+        self.symbol_map = symbol_map
+
+    def _print_Symbol(self, expr):
+        try:
+            return self.symbol_map[expr]
+        except KeyError:
+            raise ValueError(f"symbol {expr.name!r} has no C binding") from None
+
+    def _print_IfElse(self, expr):
+        c, a, b = expr.args
+        return f"(({self._print(c)}) ? ({self._print(a)}) : ({self._print(b)}))"
+
+    def _print_ZOverExpm1(self, expr):
+        return f"mf_zexpm1({self._print(expr.args[0])})"
+
+    def _print_DZOverExpm1(self, expr):
+        return f"mf_dzexpm1({self._print(expr.args[0])})"
+
+    def _print_BooleanTrue(self, expr):
+        return "1"
+
+    def _print_BooleanFalse(self, expr):
+        return "0"
+
+    def _print_NaN(self, expr):
+        return "NAN"
+
+    def _print_Infinity(self, expr):
+        return "INFINITY"
+
+    def _print_NegativeInfinity(self, expr):
+        return "-INFINITY"
+
+    def _print_Float(self, expr):
+        return repr(float(expr))
+
+    def _print_Rational(self, expr):
+        return f"({float(expr.p)!r}/{float(expr.q)!r})"
+
+    def _print_Integer(self, expr):
+        return f"{int(expr)}.0" if abs(int(expr)) < 2**53 else repr(float(expr))
+
+    def _print_Mod(self, expr):
+        a, b = expr.args
+        return f"fmod({self._print(a)}, {self._print(b)})"
+
+    def _print_sign(self, expr):
+        a = self._print(expr.args[0])
+        return f"(({a}) > 0.0 ? 1.0 : (({a}) < 0.0 ? -1.0 : 0.0))"
+
+
+def _is_logical(expr) -> bool:
+    return expr is sp.true or expr is sp.false or isinstance(
+        expr, (sp.logic.boolalg.BooleanFunction, sp.core.relational.Relational)
+    )
+
+
+def _closure(definitions, roots):
+    defined = {s: i for i, (s, _) in enumerate(definitions)}
+    needed: set[int] = set()
+    stack = [s for e in roots for s in e.free_symbols]
+    while stack:
+        s = stack.pop()
+        i = defined.get(s)
+        if i is None or i in needed:
+            continue
+        needed.add(i)
+        stack.extend(definitions[i][1].free_symbols)
+    return [definitions[i] for i in sorted(needed)]
+
+
+class KernelSource:
+    """Prints all kernels of one IR.  ``prefix`` names the C functions."""
+
+    def __init__(self, ir, prefix: str):
+        self.ir = ir
+        self.prefix = prefix
+        taken = {"t", "y", "p", "u", "n", "c", "dydt", "jv", "out"}
+        self.locals = {}
+        for s, _ in ir.assignments:
+            self.locals[s] = c_identifier(s.name, taken)
+        if ir.jacobian is not None:
+            for s, _ in ir.jacobian.derivatives:
+                self.locals[s] = c_identifier(s.name, taken)
+
+    def _map(self, batch: bool) -> dict:
+        ir = self.ir
+        m = dict(self.locals)
+        idx = "*n + c]" if batch else "]"
+        m[ir.voi.symbol] = "t"
+        for j, v in enumerate(ir.states):
+            m[v.symbol] = f"y[{j}{idx}"
+        for j, v in enumerate(ir.parameters):
+            m[v.symbol] = f"p[{j}{idx}"
+        for j, v in enumerate(ir.inputs):
+            m[v.symbol] = f"u[{j}{idx}"
+        return m
+
+    def _definitions(self):
+        defs = list(self.ir.assignments)
+        if self.ir.jacobian is not None:
+            defs += list(self.ir.jacobian.derivatives)
+        return defs
+
+    def _body(self, results, batch: bool, indent: str):
+        """Lines computing ``results`` = [(lhs C text template, expr)]."""
+        printer = CKernelPrinter(self._map(batch))
+        defs = _closure(self._definitions(), [e for _, e in results])
+        lines = []
+        for s, e in defs:
+            ctype = "const int" if _is_logical(e) else "const double"
+            lines.append(f"{indent}{ctype} {self.locals[s]} = {printer.doprint(e)};")
+        for lhs, e in results:
+            lines.append(f"{indent}{lhs} = {printer.doprint(e)};")
+        return lines
+
+    def signatures(self) -> list[str]:
+        p = self.prefix
+        s = "double t, const double *y, const double *p, const double *u"
+        b = "int n, double t, const double *restrict y, const double *restrict p, const double *restrict u"
+        return [
+            f"void {p}_rhs({s}, double *dydt)",
+            f"void {p}_jac({s}, double *jv)",
+            f"void {p}_outputs({s}, double *out)",
+            f"void {p}_inputs_default(double t, const double *p, double *u)",
+            f"void {p}_rhs_batch({b}, double *restrict dydt)",
+            f"void {p}_jac_batch({b}, double *restrict jv)",
+        ]
+
+    def header(self, banner: str) -> str:
+        ir = self.ir
+        nnz = ir.jacobian.nnz if ir.jacobian is not None else 0
+        guard = self.prefix.upper() + "_H"
+        lines = [f"/* {banner} */", f"#ifndef {guard}", f"#define {guard}", ""]
+        lines += [
+            f"#define {self.prefix.upper()}_N_STATES {ir.n_states}",
+            f"#define {self.prefix.upper()}_N_PARAMETERS {len(ir.parameters)}",
+            f"#define {self.prefix.upper()}_N_INPUTS {len(ir.inputs)}",
+            f"#define {self.prefix.upper()}_N_OUTPUTS {len(ir.outputs)}",
+            f"#define {self.prefix.upper()}_JAC_NNZ {nnz}",
+            "",
+        ]
+        lines += [sig + ";" for sig in self.signatures()]
+        lines += [f"extern const int {self.prefix}_jac_indptr[{ir.n_states + 1}];",
+                  f"extern const int {self.prefix}_jac_indices[{max(nnz, 1)}];", "", "#endif", ""]
+        return "\n".join(lines)
+
+    def source(self, banner: str, header_name: str) -> str:
+        ir = self.ir
+        sig = self.signatures()
+        out = [f"/* {banner} */", f'#include "{header_name}"', PREAMBLE]
+        jac = ir.jacobian
+        nnz = jac.nnz if jac is not None else 0
+        indptr = jac.indptr(ir.n_states) if jac is not None else [0] * (ir.n_states + 1)
+        indices = list(jac.cols) if jac is not None and nnz else [0]
+        out.append(f"const int {self.prefix}_jac_indptr[{ir.n_states + 1}] = {{{', '.join(map(str, indptr))}}};")
+        out.append(f"const int {self.prefix}_jac_indices[{max(nnz, 1)}] = {{{', '.join(map(str, indices))}}};")
+        out.append("")
+
+        rhs = [(f"dydt[{i}]", e) for i, e in enumerate(ir.rates)]
+        rhs_b = [(f"dydt[{i}*n + c]", e) for i, e in enumerate(ir.rates)]
+        jv = [(f"jv[{k}]", e) for k, e in enumerate(jac.values)] if jac is not None else []
+        jv_b = [(f"jv[{k}*n + c]", e) for k, e in enumerate(jac.values)] if jac is not None else []
+        outs = [(f"out[{k}]", v.symbol) for k, v in enumerate(ir.outputs)]
+        out += self._emit(sig[0], rhs, False)
+        out += self._emit(sig[1], jv, False)
+        out += self._emit(sig[2], outs, False)
+        out += self._emit_defaults(sig[3])
+        out += self._emit(sig[4], rhs_b, True)
+        out += self._emit(sig[5], jv_b, True)
+        return "\n".join(out) + "\n"
+
+    def _emit(self, signature, results, batch):
+        lines = [signature, "{"]
+        lines += ["    (void)t; (void)y; (void)p; (void)u;"]
+        if batch:
+            lines.append("    #pragma omp simd")
+            lines.append("    for (int c = 0; c < n; ++c) {")
+            lines += self._body(results, True, "        ")
+            lines.append("    }")
+        else:
+            lines += self._body(results, False, "    ")
+        lines += ["}", ""]
+        return lines
+
+    def _emit_defaults(self, signature):
+        ir = self.ir
+        printer = CKernelPrinter(self._map(False))
+        lines = [signature, "{", "    (void)t; (void)p; (void)u;"]
+        for k, (v, e) in enumerate(zip(ir.inputs, ir.input_defaults)):
+            value = e if e is not None else sp.Float(v.value or 0.0)
+            lines.append(f"    u[{k}] = {printer.doprint(value)};")
+        lines += ["}", ""]
+        return lines

@@ -1,0 +1,47 @@
+"""Package build: the bundled models' kernels are generated inside build_ext.
+
+Generation runs only when extensions are built (not for metadata), into the
+build tree; see build_hooks/bundled.py.
+"""
+import os
+import sys
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+
+class BuildKernels(build_ext):
+    def run(self):
+        from Cython.Build import cythonize
+
+        from build_hooks.bundled import generate_bundled, load_codegen
+
+        codegen = load_codegen()
+        gen_dir = os.path.join(os.path.abspath(self.build_temp), "myoforge-generated")
+        exts = []
+        for name, sources in generate_bundled(gen_dir):
+            exts.append(Extension(
+                name, sources,
+                include_dirs=[os.path.dirname(sources[0])],
+                extra_compile_args=list(codegen.build.kernel_cflags()),
+                libraries=["mvec", "m"],
+            ))
+        self.extensions = cythonize(exts, language_level=3, quiet=True,
+                                    build_dir=os.path.join(gen_dir, "cython"))
+        for ext in self.extensions:  # what setuptools' finalize_options does per extension
+            ext._full_name = self.get_ext_fullname(ext.name)
+            ext._links_to_dynamic = False
+            ext._needs_stub = False
+            self.ext_map[ext._full_name] = ext
+            self.ext_map[ext._full_name.split(".")[-1]] = ext
+        super().run()
+
+
+setup(
+    # A placeholder so setuptools knows the wheel holds extensions; BuildKernels replaces it.
+    ext_modules=[Extension("myoforge.models._placeholder", sources=[])],
+    cmdclass={"build_ext": BuildKernels},
+)
