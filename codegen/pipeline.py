@@ -128,3 +128,37 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
         return src.write(folder)
 
     return build.build_cached(key, module_name, write_sources)
+
+
+def describe(path) -> dict:
+    """What ``myoforge info`` prints: type, states, constants, candidate inputs, issues."""
+    from .frontend import analyse_model
+    from .lift import _lift_equations
+
+    analysed = analyse_model(path, [])
+    voi, states, constants, assignments, _, meta = _lift_equations(analysed)
+    t = voi.symbol
+    state_syms = {s.symbol for s in states}
+    time_only = []
+    amap = dict(assignments)
+    # an algebraic variable is a candidate input if its definition, followed back, touches t but no state
+    reach: dict = {}
+    for sym, expr in assignments:
+        fs = set(expr.free_symbols)
+        for s in list(fs):
+            fs |= reach.get(s, set())
+        reach[sym] = fs
+        if t in fs and not (fs & state_syms):
+            time_only.append(meta[sym].qname)
+    return {
+        "name": analysed.model.name(),
+        "file": str(analysed.path),
+        "cellml_version": analysed.cellml_version,
+        "type": analysed.type,
+        "voi": f"{voi.qname} [{voi.units}]",
+        "states": [(s.qname, s.units, s.value) for s in states],
+        "constants": [(meta[s].qname, meta[s].units, v) for s, v in constants.items()],
+        "algebraic": [meta[s].qname for s in amap],
+        "candidate_inputs": time_only,
+        "issues": [str(i) for i in analysed.warnings],
+    }

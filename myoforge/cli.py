@@ -1,0 +1,153 @@
+"""The ``myoforge`` command.
+
+    myoforge info MODEL.cellml
+    myoforge generate MODEL.cellml [--input C/V]... [--parameter C/V]... [--output C/V]... -o DIR
+    myoforge compile MODEL.cellml [same options]
+    myoforge simulate-cell MODEL --duration MS [--protocol P] [--rtol R --atol A] [--plot out.png] [--save out.npz]
+
+Bad input ends with a one-line error (plus the model's issue list, where
+there is one) and exit status 2, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _roles(parser):
+    parser.add_argument("--input", action="append", default=[], metavar="C/V",
+                        help="variable supplied at run time (e.g. wal_environment/I_HH); repeatable")
+    parser.add_argument("--parameter", action="append", default=[], metavar="C/V",
+                        help="constant kept settable at run time; repeatable")
+    parser.add_argument("--output", action="append", default=[], metavar="C/V",
+                        help="algebraic variable computed by the outputs kernel; repeatable")
+
+
+def _cmd_info(args):
+    from myoforge.codegen.pipeline import describe
+
+    d = describe(args.model)
+    print(f"model {d['name']} ({d['file']}), CellML {d['cellml_version']}, analyser type {d['type']}")
+    print(f"variable of integration: {d['voi']}")
+    print(f"{len(d['states'])} states:")
+    for name, units, value in d["states"]:
+        print(f"  {name} [{units}] = {value}")
+    print(f"candidate inputs (algebraic variables that depend on time only): {', '.join(d['candidate_inputs']) or 'none'}")
+    print(f"{len(d['constants'])} constants (possible parameters):")
+    for name, units, value in d["constants"]:
+        print(f"  {name} [{units}] = {value}")
+    print(f"{len(d['algebraic'])} algebraic variables (possible outputs)")
+    for issue in d["issues"]:
+        print(f"  {issue}")
+    return 0
+
+
+def _cmd_generate(args):
+    from myoforge.codegen import generate
+
+    src = generate(args.model, args.input, args.parameter, args.output)
+    names = src.write(args.o)
+    for n in (names[0], names[0].replace(".c", ".h"), names[1]):
+        print(Path(args.o) / n)
+    return 0
+
+
+def _cmd_compile(args):
+    from myoforge.codegen import compile_model
+
+    mod = compile_model(args.model, args.input, args.parameter, args.output)
+    print(mod.__file__)
+    return 0
+
+
+def _load_kernel(model: str, roles):
+    from myoforge.runtime import Kernel, bundled_names
+
+    if model in bundled_names() or not (model.endswith(".cellml") or Path(model).exists()):
+        return Kernel(model)
+    from myoforge.codegen import compile_model
+
+    return Kernel(compile_model(model, *roles))
+
+
+def _cmd_simulate_cell(args):
+    from myoforge.runtime import parse_protocol, simulate
+
+    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output))
+    inputs = {}
+    if args.protocol and args.protocol != "builtin":
+        if not kernel.input_names:
+            raise ValueError(f"{kernel.name} has no inputs for --protocol to drive")
+        target = args.protocol_input or kernel.input_names[0]
+        inputs[target] = parse_protocol(args.protocol)
+    dt_out = args.dt_out or args.duration / 20000.0
+    result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
+                      atol=args.atol, max_step=args.max_step, progress=True)
+    a2 = next((n for n in kernel.state_names if n.endswith("/A_2")), None)
+    print(result.summary(extra=a2))
+    if args.save:
+        if str(args.save).endswith(".csv"):
+            result.to_csv(args.save)
+        else:
+            result.to_npz(args.save)
+        print(f"saved {args.save}")
+    if args.plot:
+        from myoforge.runtime.plot import plot_cell
+
+        plot_cell(result, args.plot)
+        print(f"plot written to {args.plot}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="myoforge", description="CellML models to compiled kernels and simulations")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("info", help="describe a CellML model")
+    s.add_argument("model")
+    s.set_defaults(func=_cmd_info)
+
+    s = sub.add_parser("generate", help="write the generated .c/.h/.pyx")
+    s.add_argument("model")
+    _roles(s)
+    s.add_argument("-o", required=True, metavar="DIR")
+    s.set_defaults(func=_cmd_generate)
+
+    s = sub.add_parser("compile", help="build the kernels into the cache and print the module path")
+    s.add_argument("model")
+    _roles(s)
+    s.set_defaults(func=_cmd_compile)
+
+    s = sub.add_parser("simulate-cell", help="simulate one cell")
+    s.add_argument("model", help="bundled model name (e.g. shorten_fast) or a CellML file")
+    s.add_argument("--duration", type=float, required=True, help="in the model's time units (ms for Shorten)")
+    s.add_argument("--dt-out", type=float, default=None, help="output interval (default: duration/20000)")
+    s.add_argument("--protocol", default="builtin",
+                   help="builtin | constant:A | pulses:A,WIDTH,PERIOD[,START[,COUNT]] | times:A,WIDTH,T1;T2;...")
+    s.add_argument("--protocol-input", default=None, help="input the protocol drives (default: the first)")
+    s.add_argument("--rtol", type=float, default=1e-6)
+    s.add_argument("--atol", type=float, default=1e-8)
+    s.add_argument("--max-step", type=float, default=0.0)
+    s.add_argument("--plot", default=None, metavar="PNG")
+    s.add_argument("--save", default=None, metavar="NPZ|CSV")
+    _roles(s)
+    s.set_defaults(func=_cmd_simulate_cell)
+    return p
+
+
+def main(argv=None) -> int:
+    from myoforge.codegen.errors import CodegenError
+    from myoforge.runtime.errors import RuntimeErrorBase
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CodegenError, RuntimeErrorBase, ValueError, KeyError, OSError) as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+        print(f"myoforge: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

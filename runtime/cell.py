@@ -1,0 +1,235 @@
+"""Single-cell simulation: LSODA-style stiff integration on compiled kernels.
+
+The backend is ODEPACK's LSODA (``scipy.integrate.odeint``), which switches
+automatically between non-stiff Adams and stiff BDF, as the thesis did
+(Sections 3.2.1 and 4.1.1), here with the generated analytic Jacobian.  The
+span is cut at every protocol edge and every time breakpoint of the model's
+own piecewise inputs, and LSODA is restarted on each segment, so no step
+straddles a stimulus edge.  Inside a segment, inputs are evaluated at times
+clipped strictly into the segment's interior, so the value on a segment is
+the value the protocol has there, whatever the integrator probes.
+"""
+from __future__ import annotations
+
+import sys
+import time as _time
+from typing import Mapping
+
+import numpy as np
+from scipy.integrate import odeint
+
+from .errors import IntegrationError
+from .kernels import Kernel
+from .protocols import Builtin, Constant, Protocol
+from .results import CellResult
+
+ERROR_CONTROLS = ("mixed", "absolute", "relative")
+
+
+def default_inputs(kernel: Kernel, parameters=None) -> dict:
+    """The model's built-in input equations where it has them, else constants at the default."""
+    out = {}
+    for k, name in enumerate(kernel.input_names):
+        if kernel.input_has_default[k]:
+            out[name] = Builtin(kernel, k, parameters)
+        else:
+            out[name] = Constant(0.0)
+    return out
+
+
+def _tolerances(kernel, rtol, atol, error_control):
+    if error_control not in ERROR_CONTROLS:
+        raise ValueError(f"error_control must be one of {ERROR_CONTROLS}, got {error_control!r}")
+    if isinstance(atol, Mapping):
+        a = np.full(kernel.n_states, 1e-8)
+        for name, v in atol.items():
+            a[kernel.state_index(name)] = v
+        atol = a
+    atol = np.broadcast_to(np.asarray(atol, dtype=float), (kernel.n_states,)).copy()
+    rtol = np.broadcast_to(np.asarray(rtol, dtype=float), (kernel.n_states,)).copy()
+    if error_control == "absolute":
+        rtol[:] = 0.0
+    elif error_control == "relative":
+        atol[:] = 1e-300  # LSODA needs a positive weight; relative control only
+    if np.any(rtol < 0) or np.any(atol < 0):
+        raise ValueError("tolerances must be non-negative")
+    return rtol, atol
+
+
+def _segments(t0, t1, protocols):
+    edges = {t0, t1}
+    for p in protocols:
+        edges.update(p.edges(t0, t1))
+    return np.array(sorted(edges))
+
+
+def simulate(
+    kernel,
+    duration: float | None = None,
+    *,
+    t0: float = 0.0,
+    t_end: float | None = None,
+    dt_out: float | None = None,
+    t_eval=None,
+    inputs: Mapping[str, Protocol] | None = None,
+    y0=None,
+    parameters=None,
+    rtol=1e-6,
+    atol=1e-8,
+    error_control: str = "mixed",
+    max_step: float = 0.0,
+    max_steps_per_segment: int = 500000,
+    progress: bool = False,
+) -> CellResult:
+    """Integrate one cell of ``kernel`` (a :class:`Kernel`, module or bundled name).
+
+    Parameters
+    ----------
+    duration, t0, t_end:
+        The span is ``[t0, t0 + duration]`` (or ``[t0, t_end]``), in the
+        model's time units.
+    dt_out, t_eval:
+        Output times: every ``dt_out``, or the given array (default: 1000 points).
+    inputs:
+        ``{input name: Protocol}``; unnamed inputs use the model's built-in
+        equation if it has one, else 0.
+    y0, parameters:
+        Arrays, or dicts of overrides by name.
+    rtol, atol, error_control:
+        Scalars or per-state arrays (``atol`` also a dict by state name);
+        ``error_control`` is ``"mixed"`` (LSODA's weight rtol*|y| + atol),
+        ``"absolute"`` (rtol = 0) or ``"relative"`` (atol ~ 0).
+    max_step:
+        Largest step (0: no limit).
+    """
+    if not isinstance(kernel, Kernel):
+        kernel = Kernel(kernel)
+    mod = kernel.module
+    if t_end is None:
+        if duration is None:
+            raise ValueError("give duration or t_end")
+        t_end = t0 + duration
+    if not t_end > t0:
+        raise ValueError(f"the end time {t_end} must be after the start time {t0}")
+    if t_eval is None:
+        if dt_out is None:
+            dt_out = (t_end - t0) / 1000.0
+        n_out = int(np.floor((t_end - t0) / dt_out + 1e-9)) + 1
+        t_eval = t0 + dt_out * np.arange(n_out)
+        if t_eval[-1] < t_end - 1e-12 * abs(t_end):
+            t_eval = np.append(t_eval, t_end)
+    t_eval = np.asarray(t_eval, dtype=float)
+    if np.any(np.diff(t_eval) <= 0) or t_eval[0] < t0 or t_eval[-1] > t_end:
+        raise ValueError("t_eval must be increasing and inside the span")
+
+    p = parameters if isinstance(parameters, np.ndarray) else kernel.parameters(parameters)
+    y = np.array(y0, dtype=float) if isinstance(y0, (np.ndarray, list, tuple)) else kernel.initial_state(y0)
+    if y.shape != (kernel.n_states,):
+        raise ValueError(f"y0 must have {kernel.n_states} entries")
+    protos = default_inputs(kernel, p)
+    for name, proto in (inputs or {}).items():
+        kernel.input_index(name)
+        protos[name] = proto
+    proto_list = [protos[n] for n in kernel.input_names]
+    rtol_v, atol_v = _tolerances(kernel, rtol, atol, error_control)
+
+    edges = _segments(t0, t_end, proto_list)
+    n = kernel.n_states
+    u = np.zeros(len(proto_list))
+    dydt = np.empty(n)
+    jac = np.zeros((n, n))
+    rhs_k, jac_k = mod.rhs, mod.jacobian
+    states_out = np.empty((len(t_eval), n))
+    stats = {"steps": 0, "rhs_evaluations": 0, "jacobian_evaluations": 0, "lu_factorisations": 0,
+             "segments": 0, "method_switches": 0}
+    last_seen = [t0, y]
+    out_k = 0
+    if t_eval[0] == t0:
+        states_out[0] = y
+        out_k = 1
+    wall0 = _time.perf_counter()
+    cpu0 = _time.process_time()
+
+    for s in range(len(edges) - 1):
+        a, b = float(edges[s]), float(edges[s + 1])
+        lo, hi = a + 1e-9 * (b - a), b - 1e-9 * (b - a)
+        constant_inputs = all(pr.piecewise_constant for pr in proto_list)
+        if constant_inputs:
+            mid = 0.5 * (a + b)
+            for k, pr in enumerate(proto_list):
+                u[k] = pr.value(mid)
+
+            def f(t, yy):
+                last_seen[0], last_seen[1] = t, yy
+                return rhs_k(t, yy, p, u, dydt)
+
+            def jf(t, yy):
+                return jac_k(t, yy, p, u, jac)
+        else:
+            def set_inputs(t):
+                tc = min(max(t, lo), hi)
+                for k, pr in enumerate(proto_list):
+                    u[k] = pr.value(tc)
+
+            def f(t, yy):
+                last_seen[0], last_seen[1] = t, yy
+                set_inputs(t)
+                return rhs_k(t, yy, p, u, dydt)
+
+            def jf(t, yy):
+                set_inputs(t)
+                return jac_k(t, yy, p, u, jac)
+
+        k_end = out_k
+        while k_end < len(t_eval) and t_eval[k_end] <= b:
+            k_end += 1
+        times = np.concatenate([[a], t_eval[out_k:k_end]])
+        if times[-1] != b:
+            times = np.append(times, b)
+        sol, info = odeint(f, y, times, Dfun=jf, tfirst=True, rtol=rtol_v, atol=atol_v, hmax=max_step,
+                           mxstep=max_steps_per_segment, full_output=True, printmessg=False)
+        ok = info["message"].startswith("Integration successful")
+        if not ok or not np.all(np.isfinite(sol[-1])):
+            _raise_failure(kernel, info, sol, times, last_seen, p, u)
+        stats["steps"] += int(info["nst"][-1])
+        stats["rhs_evaluations"] += int(info["nfe"][-1])
+        stats["jacobian_evaluations"] += int(info["nje"][-1])
+        stats["lu_factorisations"] += int(info["nje"][-1])  # LSODA forms and factors P = I - h*l0*J after each J
+        stats["method_switches"] += int(np.count_nonzero(np.diff(info["mused"]))) if len(info["mused"]) > 1 else 0
+        stats["segments"] += 1
+        n_new = k_end - out_k
+        if n_new:
+            states_out[out_k:k_end] = sol[1:1 + n_new]
+        out_k = k_end
+        y = sol[-1].copy()
+        if progress and sys.stderr.isatty():
+            print(f"\r  t = {b:.6g} / {t_end:.6g} {kernel.units.get(kernel.voi_name, '')}", end="", file=sys.stderr)
+    if progress and sys.stderr.isatty():
+        print(file=sys.stderr)
+    stats["cpu_seconds"] = _time.process_time() - cpu0
+    stats["wall_seconds"] = _time.perf_counter() - wall0
+
+    inputs_out = np.empty((len(t_eval), len(proto_list)))
+    outputs_out = np.empty((len(t_eval), len(kernel.output_names)))
+    for i, t in enumerate(t_eval):
+        for k, pr in enumerate(proto_list):
+            inputs_out[i, k] = pr.value(t)
+        mod.outputs(t, states_out[i], p, inputs_out[i], outputs_out[i])
+    return CellResult(kernel, t_eval, states_out, outputs_out, inputs_out, p.copy(), stats)
+
+
+def _raise_failure(kernel, info, sol, times, last_seen, p, u):
+    t_fail = float(info["tcur"][-1]) if len(info.get("tcur", [])) else float(times[0])
+    good = [row for row in sol if np.all(np.isfinite(row))]
+    y_last = np.array(last_seen[1], dtype=float) if last_seen[1] is not None else good[-1]
+    if not np.all(np.isfinite(y_last)) and good:
+        y_last = good[-1]
+    rates = kernel.module.rhs(float(last_seen[0]), y_last, p, u)
+    bad = [kernel.state_names[i] for i in range(kernel.n_states) if not np.isfinite(rates[i])]
+    culprit = f"d({bad[0]})/dt" if bad else None
+    if not bad:
+        big = int(np.argmax(np.abs(rates)))
+        culprit = f"none non-finite; largest rate d({kernel.state_names[big]})/dt = {rates[big]:.3g}"
+    state = dict(zip(kernel.state_names, y_last))
+    inputs = dict(zip(kernel.input_names, u))
+    raise IntegrationError(f"{kernel.name}: LSODA failed: {info['message']}", t_fail, state, inputs, culprit)

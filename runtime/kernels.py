@@ -1,0 +1,93 @@
+"""Kernel modules: the bundled-model registry and a thin, name-aware view of a module.
+
+A kernel module is any extension made by :mod:`myoforge.codegen` (bundled
+ones live in :mod:`myoforge.models`).  This file never imports sympy or
+libcellml.
+"""
+from __future__ import annotations
+
+import importlib
+import pkgutil
+
+import numpy as np
+
+from .errors import ModelNotFoundError
+
+
+def bundled_names() -> list[str]:
+    import myoforge.models as models
+
+    return sorted(m.name for m in pkgutil.iter_modules(models.__path__) if not m.name.startswith("_"))
+
+
+def load_bundled(name: str):
+    """Import ``myoforge.models.<name>``."""
+    try:
+        return importlib.import_module(f"myoforge.models.{name}")
+    except ImportError:
+        known = ", ".join(bundled_names()) or "none (were the extensions built?)"
+        raise ModelNotFoundError(f"no bundled model '{name}'; bundled models: {known}") from None
+
+
+class Kernel:
+    """A kernel module plus name lookups, default arrays and index maps."""
+
+    def __init__(self, module):
+        if isinstance(module, str):
+            module = load_bundled(module)
+        self.module = module
+        self.n_states = module.N_STATES
+        self.state_names = tuple(module.STATE_NAMES)
+        self.parameter_names = tuple(module.PARAMETER_NAMES)
+        self.input_names = tuple(module.INPUT_NAMES)
+        self.output_names = tuple(module.OUTPUT_NAMES)
+        self.units = dict(zip(self.state_names, module.STATE_UNITS))
+        self.units.update(zip(self.parameter_names, module.PARAMETER_UNITS))
+        self.units.update(zip(self.input_names, module.INPUT_UNITS))
+        self.units.update(zip(self.output_names, module.OUTPUT_UNITS))
+        self.units[module.VOI_NAME] = module.VOI_UNITS
+        self.voi_name = module.VOI_NAME
+        self.time_breakpoints = tuple(module.TIME_BREAKPOINTS)
+        self.input_has_default = tuple(module.INPUT_HAS_DEFAULT)
+        self.jac_indptr = np.asarray(module.JAC_INDPTR)
+        self.jac_indices = np.asarray(module.JAC_INDICES)
+
+    @property
+    def name(self) -> str:
+        return self.module.MODEL_NAME
+
+    def _index(self, names, name, what):
+        try:
+            return names.index(name)
+        except ValueError:
+            close = [n for n in names if n.rsplit("/", 1)[-1] == name.rsplit("/", 1)[-1]]
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise KeyError(f"{self.name}: no {what} named '{name}'{hint}") from None
+
+    def state_index(self, name: str) -> int:
+        return self._index(self.state_names, name, "state")
+
+    def parameter_index(self, name: str) -> int:
+        return self._index(self.parameter_names, name, "parameter")
+
+    def input_index(self, name: str) -> int:
+        return self._index(self.input_names, name, "input")
+
+    def initial_state(self, overrides: dict | None = None) -> np.ndarray:
+        y = self.module.initial_state()
+        for k, v in (overrides or {}).items():
+            y[self.state_index(k)] = v
+        return y
+
+    def parameters(self, overrides: dict | None = None) -> np.ndarray:
+        p = self.module.default_parameters()
+        for k, v in (overrides or {}).items():
+            p[self.parameter_index(k)] = v
+        return p
+
+    def jacobian_sparse(self, values):
+        """A scipy CSR matrix from Jacobian values."""
+        from scipy.sparse import csr_matrix
+
+        n = self.n_states
+        return csr_matrix((values, self.jac_indices, self.jac_indptr), shape=(n, n))

@@ -1,0 +1,173 @@
+"""Stimulus protocols: what drives a kernel's input variables over time.
+
+Every protocol gives ``value(t)`` and ``edges(t0, t1)``, the times in
+``(t0, t1)`` where it may jump.  The integrators stop and restart at every
+edge, and evaluate a protocol strictly inside each segment, so no step ever
+straddles a pulse (and a pulse shorter than any step is still seen).
+"""
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+
+class Protocol:
+    """Base class.  ``piecewise_constant`` protocols are constant between edges."""
+
+    piecewise_constant = True
+
+    def value(self, t: float) -> float:
+        raise NotImplementedError
+
+    def edges(self, t0: float, t1: float) -> list[float]:
+        return []
+
+
+@dataclass
+class Constant(Protocol):
+    """A constant input."""
+
+    amplitude: float = 0.0
+
+    def value(self, t):
+        return self.amplitude
+
+
+@dataclass
+class PulseTimes(Protocol):
+    """Rectangular pulses of ``amplitude`` and ``width`` starting at the given times."""
+
+    times: Sequence[float]
+    amplitude: float
+    width: float
+    baseline: float = 0.0
+
+    def __post_init__(self):
+        self.times = np.sort(np.asarray(self.times, dtype=float))
+        if self.width <= 0:
+            raise ValueError(f"pulse width must be positive, got {self.width}")
+        if len(self.times) > 1 and np.min(np.diff(self.times)) < self.width:
+            raise ValueError("pulses overlap: the spacing of pulse times is less than the width")
+
+    def value(self, t):
+        k = bisect.bisect_right(self.times, t) - 1
+        if k >= 0 and t < self.times[k] + self.width:
+            return self.amplitude
+        return self.baseline
+
+    def edges(self, t0, t1):
+        e = np.concatenate([self.times, self.times + self.width])
+        return sorted(float(x) for x in e if t0 < x < t1)
+
+
+def PulseTrain(amplitude: float, width: float, period: float, start: float = 0.0,
+               count: int | None = None, stop: float | None = None, baseline: float = 0.0) -> PulseTimes:
+    """``count`` pulses (or until ``stop``) every ``period`` from ``start``."""
+    if period <= 0:
+        raise ValueError(f"period must be positive, got {period}")
+    if count is None:
+        if stop is None:
+            raise ValueError("give count or stop")
+        count = int(np.floor((stop - start) / period + 1e-9)) + 1
+    times = start + period * np.arange(count)
+    return PulseTimes(times, amplitude, width, baseline)
+
+
+@dataclass
+class Function(Protocol):
+    """A user callable ``f(t)``; ``breakpoints`` are its discontinuities, if any."""
+
+    func: Callable[[float], float]
+    breakpoints: Sequence[float] = field(default_factory=tuple)
+    piecewise_constant = False
+
+    def value(self, t):
+        return float(self.func(t))
+
+    def edges(self, t0, t1):
+        return sorted(float(x) for x in self.breakpoints if t0 < x < t1)
+
+
+@dataclass
+class Builtin(Protocol):
+    """The model's own equation for the input (e.g. its built-in stimulus).
+
+    Breakpoints come from the generated kernel (piecewise conditions in time,
+    found at codegen time).
+    """
+
+    kernel: object
+    index: int
+    parameters: np.ndarray | None = None
+    piecewise_constant = False
+
+    def __post_init__(self):
+        self._u = np.empty(len(self.kernel.input_names))
+        if self.parameters is None:
+            self.parameters = self.kernel.module.default_parameters()
+
+    def value(self, t):
+        self.kernel.module.inputs_default(t, self.parameters, self._u)
+        return float(self._u[self.index])
+
+    def edges(self, t0, t1):
+        return [b for b in self.kernel.time_breakpoints if t0 < b < t1]
+
+
+def parse_protocol(text: str) -> Protocol:
+    """Parse a CLI protocol: ``builtin``, ``constant:A``, ``pulses:A,WIDTH,PERIOD[,START[,COUNT]]``
+    or ``times:A,WIDTH,T1;T2;...``."""
+    kind, _, rest = text.partition(":")
+    try:
+        if kind == "constant":
+            return Constant(float(rest))
+        if kind == "pulses":
+            f = [float(x) for x in rest.split(",")]
+            if len(f) < 3:
+                raise ValueError
+            start = f[3] if len(f) > 3 else 0.0
+            if len(f) > 4:
+                return PulseTrain(f[0], f[1], f[2], start, count=int(f[4]))
+            return OpenPulseTrain(f[0], f[1], f[2], start)
+        if kind == "times":
+            a, w, times = rest.split(",", 2)
+            return PulseTimes([float(x) for x in times.split(";") if x], float(a), float(w))
+    except ValueError:
+        pass
+    raise ValueError(
+        f"cannot parse protocol '{text}'; use builtin, constant:A, pulses:A,WIDTH,PERIOD[,START[,COUNT]] "
+        "or times:A,WIDTH,T1;T2;..."
+    )
+
+
+class OpenPulseTrain(Protocol):
+    """A pulse train without end (pulses every period from start)."""
+
+    def __init__(self, amplitude, width, period, start):
+        if period <= 0 or width <= 0 or width > period:
+            raise ValueError("need 0 < width <= period")
+        self.amplitude, self.width, self.period, self.start = amplitude, width, period, start
+
+    def value(self, t):
+        if t < self.start:
+            return 0.0
+        phase = (t - self.start) % self.period
+        return self.amplitude if phase < self.width else 0.0
+
+    def edges(self, t0, t1):
+        k0 = max(0, int(np.floor((t0 - self.start) / self.period)))
+        out = []
+        k = k0
+        while True:
+            on = self.start + k * self.period
+            if on >= t1:
+                break
+            for e in (on, on + self.width):
+                if t0 < e < t1:
+                    out.append(e)
+            k += 1
+        return out
+

@@ -1,0 +1,75 @@
+"""Results of simulations: arrays by variable name, units, solver statistics, I/O."""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class CellResult:
+    """Time, states, outputs and inputs of one cell simulation.
+
+    ``result["wal_environment/vS"]`` gives a column by name (state, output,
+    input, or the variable of integration); ``result.units(name)`` its units;
+    ``result.stats`` the solver statistics.
+    """
+
+    kernel: object
+    t: np.ndarray
+    states: np.ndarray
+    outputs: np.ndarray
+    inputs: np.ndarray
+    parameters: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+    def names(self) -> list[str]:
+        k = self.kernel
+        return [k.voi_name, *k.state_names, *k.output_names, *k.input_names]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        k = self.kernel
+        if name in (k.voi_name, "t", "time"):
+            return self.t
+        for names, arr in ((k.state_names, self.states), (k.output_names, self.outputs),
+                           (k.input_names, self.inputs)):
+            if name in names:
+                return arr[:, names.index(name)]
+        raise KeyError(f"no variable '{name}' in this result; it has {', '.join(self.names())}")
+
+    def units(self, name: str) -> str:
+        return self.kernel.units[name]
+
+    def final_state(self) -> np.ndarray:
+        return self.states[-1].copy()
+
+    def to_npz(self, path) -> None:
+        k = self.kernel
+        np.savez(path, t=self.t, states=self.states, outputs=self.outputs, inputs=self.inputs,
+                 parameters=self.parameters,
+                 state_names=np.array(k.state_names), output_names=np.array(k.output_names),
+                 input_names=np.array(k.input_names), parameter_names=np.array(k.parameter_names),
+                 units=np.array([self.units(n) for n in self.names()]), names=np.array(self.names()))
+
+    def to_csv(self, path) -> None:
+        names = self.names()
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow([f"{n} [{self.units(n)}]" for n in names])
+            data = np.column_stack([self.t, self.states, self.outputs, self.inputs])
+            for row in data:
+                w.writerow([repr(float(x)) for x in row])
+
+    def summary(self, voltage: str | None = None, extra: str | None = None) -> str:
+        """One line: peak of ``voltage`` (default: the first state named like a potential) and its time."""
+        k = self.kernel
+        v = voltage or next((n for n in k.state_names if n.endswith("/vS") or n.endswith("/V")), k.state_names[0])
+        i = int(np.argmax(self[v]))
+        line = f"peak {v} = {self[v][i]:.4g} {self.units(v)} at t = {self.t[i]:.4g} {self.units(k.voi_name)}"
+        if extra and extra in self.names():
+            line += f"; max {extra} = {np.max(self[extra]):.4g} {self.units(extra)}"
+        s = self.stats
+        line += (f"; {s.get('steps', 0)} steps, {s.get('rhs_evaluations', 0)} RHS, "
+                 f"{s.get('jacobian_evaluations', 0)} Jacobian evaluations, {s.get('cpu_seconds', 0):.3f} s CPU")
+        return line
