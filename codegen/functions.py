@@ -81,3 +81,23 @@ class DZOverExpm1(sp.Function):
 
     def _eval_is_real(self):
         return self.args[0].is_real
+
+
+class Exp(sp.exp):
+    """``exp`` that keeps its argument whole.
+
+    sympy's ``exp(x + 2.0)`` evaluates to ``7.389*exp(x)``.  After constant
+    folding that turns the Hund-Rudy model's ``exp(-9.97*(V + 44.6))`` into
+    ``7.7e-194*exp(-9.97*V)``, which overflows to inf at rest (inf*0 = NaN in
+    the Jacobian) where the original is finite.  The IR keeps exponents as the
+    model wrote them.
+    """
+
+    @classmethod
+    def eval(cls, arg):
+        if arg.is_Add and not arg.is_number:
+            return None
+        return super().eval(arg)
+
+    def _eval_evalf(self, prec):
+        return sp.exp(self.args[0])._eval_evalf(prec)

@@ -14,7 +14,7 @@ import libcellml
 import sympy as sp
 
 from .errors import CellMLError, UnsupportedModelError
-from .functions import IfElse
+from .functions import Exp, IfElse
 from .frontend import AnalysedModel, analyse_model, find_variable
 from .ir import ModelIR, Var, dependency_order, topological_sort
 
@@ -34,7 +34,7 @@ def qname_of(variable: libcellml.Variable) -> str:
 
 
 _UNARY = {
-    A.EXP: sp.exp, A.LN: sp.log, A.ABS: sp.Abs, A.FLOOR: sp.floor, A.CEILING: sp.ceiling,
+    A.EXP: Exp, A.LN: sp.log, A.ABS: sp.Abs, A.FLOOR: sp.floor, A.CEILING: sp.ceiling,
     A.SIN: sp.sin, A.COS: sp.cos, A.TAN: sp.tan, A.SEC: sp.sec, A.CSC: sp.csc, A.COT: sp.cot,
     A.SINH: sp.sinh, A.COSH: sp.cosh, A.TANH: sp.tanh, A.SECH: sp.sech, A.CSCH: sp.csch,
     A.COTH: sp.coth, A.ASIN: sp.asin, A.ACOS: sp.acos, A.ATAN: sp.atan, A.ASEC: sp.asec,
@@ -65,6 +65,7 @@ class AstLifter:
         self.am = analysed.analyser_model
         self.file = str(analysed.path)
         self.voi = voi_symbol
+        self.rates_used: dict = {}  # rate symbol -> state symbol, for derivatives used in equations
 
     def variable_symbol(self, variable: libcellml.Variable) -> sp.Symbol:
         av = self.am.analyserVariable(variable)
@@ -126,6 +127,13 @@ class AstLifter:
             arg = [k for k in kids if k.type() != A.LOGBASE][0]
             b = self.lift(base_nodes[0].leftChild()) if base_nodes else sp.Integer(10)
             return sp.log(self.numeric(self.lift(arg))) / sp.log(b)
+        if t == A.DIFF:
+            # a derivative used inside another equation: refer to the rate as a named intermediate
+            target = right if right is not None and right.type() == A.CI else left
+            state = self.variable_symbol(target.variable())
+            rate = sp.Symbol(f"{state.name}'", real=True)
+            self.rates_used[rate] = state
+            return rate
         if t in (A.DEGREE, A.LOGBASE, A.BVAR):
             return self.lift(left)
         if t in _UNARY:
@@ -202,7 +210,8 @@ def _equation_target(eq, lifter: AstLifter, file: str):
     ast = eq.ast()
     lhs, rhs = ast.leftChild(), ast.rightChild()
     if lhs.type() == A.DIFF:
-        return "rate", lifter.variable_symbol(lhs.rightChild().variable() if lhs.rightChild() is not None and lhs.rightChild().type() == A.CI else lhs.leftChild().variable()), lifter.lift(rhs)
+        ci = lhs.rightChild() if lhs.rightChild() is not None and lhs.rightChild().type() == A.CI else lhs.leftChild()
+        return "rate", lifter.variable_symbol(ci.variable()), lifter.lift(rhs)
     if lhs.type() == A.CI:
         return "value", lifter.variable_symbol(lhs.variable()), lifter.lift(rhs)
     if rhs.type() == A.CI:
@@ -233,7 +242,7 @@ def _lift_equations(analysed: AnalysedModel):
     for i in range(am.analyserEquationCount()):
         eq = am.analyserEquation(i)
         et = eq.type()
-        if et in (EQ.CONSTANT, EQ.EXTERNAL):
+        if et == EQ.EXTERNAL:
             continue
         if et == EQ.NLA:
             raise UnsupportedModelError(f"{file}: the model has an algebraic loop (NLA system); not supported here")
@@ -260,6 +269,12 @@ def _lift_equations(analysed: AnalysedModel):
         v = am.externalVariable(i).variable()
         meta[symbol(qname_of(v))] = Var(qname_of(v), v.units().name(), "input")
 
+    for rate_sym, state_sym in lifter.rates_used.items():
+        # d(state)/dt used in another equation: compute it once, before its users (libcellml's own
+        # generated code reads rates[j] before assigning it in such models).
+        assignments.append((rate_sym, rates[state_sym]))
+        rates[state_sym] = rate_sym
+        meta[rate_sym] = Var(rate_sym.name, "", "algebraic")
     label = lambda s: s.name  # noqa: E731
     assignments = topological_sort(assignments, label)
     # Initial values of states, possibly referring to constants or computed constants.

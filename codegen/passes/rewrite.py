@@ -4,14 +4,24 @@ optimisations rather than hand-written ones.
 """
 from __future__ import annotations
 
+import sympy as sp
 from sympy.codegen.rewriting import create_expand_pow_optimization, expm1_opt, log1p_opt, optimize
+
+from ..functions import IfElse
 
 OPTIMIZATIONS = [expm1_opt, log1p_opt, create_expand_pow_optimization(4)]
 
 
 def _opt(e):
+    """Optimise arithmetic subtrees; rebuild around conditions, which sympy's rewrites do not take."""
     if e is None or e.is_Atom:
         return e
+    if isinstance(e, sp.core.relational.Relational):
+        return type(e)(_opt(e.lhs), _opt(e.rhs), evaluate=False)
+    if isinstance(e, sp.logic.boolalg.BooleanFunction):
+        return e.func(*[_opt(a) for a in e.args])
+    if e.has(IfElse) or e.atoms(sp.core.relational.Relational):
+        return e.func(*[_opt(a) for a in e.args], evaluate=False) if e.is_Add or e.is_Mul else e.func(*[_opt(a) for a in e.args])
     return optimize(e, OPTIMIZATIONS)
 
 

@@ -94,6 +94,9 @@ class CKernelPrinter(C99CodePrinter):
         c, a, b = expr.args
         return f"(({self._print(c)}) ? ({self._print(a)}) : ({self._print(b)}))"
 
+    def _print_Exp(self, expr):
+        return f"exp({self._print(expr.args[0])})"
+
     def _print_ZOverExpm1(self, expr):
         return f"mf_zexpm1({self._print(expr.args[0])})"
 

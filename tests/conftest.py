@@ -1,0 +1,56 @@
+"""Shared fixtures: a fresh kernel cache per test session, model paths, compiled kernels."""
+from __future__ import annotations
+
+import glob
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+
+SHORTEN = ROOT / "cellml_models" / "shorten_fast.cellml"
+SHARED = ROOT.parent / "shared" / "cellml" / "devset"
+
+
+def devset_model(key: str) -> Path:
+    hits = sorted(glob.glob(str(SHARED / f"*{key}*" / "data" / "*.cellml")))
+    if not hits:
+        pytest.skip(f"devset model '{key}' not found under {SHARED}")
+    return Path(hits[0])
+
+
+@pytest.fixture(scope="session", autouse=True)
+def fresh_cache(tmp_path_factory):
+    """Compile into an empty cache so every test run regenerates kernels."""
+    d = tmp_path_factory.mktemp("myoforge-cache")
+    old = os.environ.get("MYOFORGE_CACHE_DIR")
+    os.environ["MYOFORGE_CACHE_DIR"] = str(d)
+    yield d
+    if old is None:
+        os.environ.pop("MYOFORGE_CACHE_DIR", None)
+    else:
+        os.environ["MYOFORGE_CACHE_DIR"] = old
+
+
+_compiled: dict = {}
+
+
+def compiled(path, **roles):
+    """compile_model with a per-session memo (the cache makes repeats cheap anyway)."""
+    from myoforge.codegen import compile_model
+
+    key = (str(path), tuple(sorted((k, tuple(v)) for k, v in roles.items())))
+    if key not in _compiled:
+        _compiled[key] = compile_model(path, **roles)
+    return _compiled[key]
+
+
+@pytest.fixture(scope="session")
+def shorten_module(fresh_cache):
+    """Shorten fast, regenerated from the CellML file (I_HH as input, C_m as parameter)."""
+    return compiled(SHORTEN, inputs=["wal_environment/I_HH"], parameters=["wal_environment/C_m"],
+                    outputs=["wal_environment/I_ionic_s"])
