@@ -50,7 +50,7 @@ def _tolerances(kernel, rtol, atol, error_control):
     if error_control == "absolute":
         rtol[:] = 0.0
     elif error_control == "relative":
-        atol[:] = 1e-300  # LSODA needs a positive weight; relative control only
+        atol[:] = 1e-20  # LSODA needs a positive weight (states can be 0); relative control otherwise
     if np.any(rtol < 0) or np.any(atol < 0):
         raise ValueError("tolerances must be non-negative")
     return rtol, atol
@@ -98,7 +98,8 @@ def simulate(
     rtol, atol, error_control:
         Scalars or per-state arrays (``atol`` also a dict by state name);
         ``error_control`` is ``"mixed"`` (LSODA's weight rtol*|y| + atol),
-        ``"absolute"`` (rtol = 0) or ``"relative"`` (atol ~ 0).
+        ``"absolute"`` (rtol = 0) or ``"relative"`` (atol = 1e-20, as LSODA needs
+        a positive weight for states that are 0).
     max_step:
         Largest step (0: no limit).
     """

@@ -1,0 +1,107 @@
+"""Single-cell runtime: Shorten fast with its built-in stimulus, protocols, statistics, errors,
+and the reference-trace check (kernels regenerated from the CellML file)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from myoforge.runtime import IntegrationError, Kernel, PulseTimes, PulseTrain, simulate
+
+REFERENCE = Path(__file__).parent / "reference"
+
+
+@pytest.fixture(scope="module")
+def kernel(shorten_module):
+    return Kernel(shorten_module)
+
+
+@pytest.fixture(scope="module")
+def run500(kernel):
+    return simulate(kernel, 500.0, dt_out=0.01, rtol=1e-6, atol=1e-8)
+
+
+def _upstrokes(result):
+    v = result["wal_environment/vS"]
+    return result.t[1:][(v[1:] > 0) & (v[:-1] <= 0)]
+
+
+def test_all_nine_action_potentials_fire(run500):
+    ups = _upstrokes(run500)
+    assert len(ups) == 9
+    np.testing.assert_allclose(ups, 50.0 * np.arange(9) + 0.5, atol=0.2)
+
+
+def test_first_ap_peak(kernel):
+    r = simulate(kernel, 5.0, dt_out=0.001, rtol=1e-8, atol=1e-10)
+    v = r["wal_environment/vS"]
+    i = int(np.argmax(v))
+    # thesis / issue: first AP peak about 35.1 mV near t = 0.66 ms
+    assert v[i] == pytest.approx(35.1, abs=0.2)
+    assert r.t[i] == pytest.approx(0.66, abs=0.01)
+
+
+def test_protocol_equals_builtin(kernel, run500):
+    pulses = PulseTrain(amplitude=150.0, width=0.5, period=50.0, start=0.0, count=9)
+    r = simulate(kernel, 500.0, dt_out=0.01, rtol=1e-6, atol=1e-8, inputs={"wal_environment/I_HH": pulses})
+    np.testing.assert_allclose(r.states, run500.states, rtol=1e-9, atol=1e-9)
+    assert np.max(r["wal_environment/I_HH"]) == 150.0
+
+
+def test_explicit_pulse_times_fire_each(kernel):
+    times = [3.0, 27.5, 61.0]
+    r = simulate(kernel, 80.0, dt_out=0.01, inputs={"wal_environment/I_HH": PulseTimes(times, 150.0, 0.5)})
+    np.testing.assert_allclose(_upstrokes(r), np.array(times) + 0.5, atol=0.2)
+
+
+def test_short_pulse_is_not_stepped_over(kernel):
+    """A 0.05 ms pulse (one tenth of the built-in) must still be seen: the span is cut at its edges."""
+    r = simulate(kernel, 20.0, dt_out=0.5, inputs={"wal_environment/I_HH": PulseTimes([10.0], 1500.0, 0.05)})
+    assert r.stats["segments"] == 3
+    assert np.max(r["wal_environment/vS"]) > 0.0
+
+
+def test_stats_outputs_and_names(run500, kernel, tmp_path):
+    s = run500.stats
+    for key in ("steps", "rhs_evaluations", "jacobian_evaluations", "lu_factorisations", "segments"):
+        assert s[key] > 0
+    assert s["segments"] == 18  # 17 stimulus edges inside (0, 500): 0.5, 50, 50.5, ..., 400.5
+    assert run500.units("wal_environment/vS") == "millivolt"
+    i_ion = run500["wal_environment/I_ionic_s"]
+    assert i_ion.shape == run500.t.shape and np.all(np.isfinite(i_ion))
+    # output computed from the recorded state must equal the kernel evaluated directly
+    k = 1234
+    direct = kernel.module.outputs(run500.t[k], run500.states[k], run500.parameters, run500.inputs[k])
+    assert i_ion[k] == direct[0]
+    run500.to_npz(tmp_path / "r.npz")
+    data = np.load(tmp_path / "r.npz")
+    assert list(data["state_names"]) == list(kernel.state_names)
+    run500.to_csv(tmp_path / "r.csv")
+    assert (tmp_path / "r.csv").read_text().splitlines()[0].startswith("cell/time [millisecond]")
+
+
+def test_error_control_modes(kernel):
+    a = simulate(kernel, 2.0, error_control="absolute", atol=1e-8)
+    b = simulate(kernel, 2.0, error_control="relative", rtol=1e-7)
+    assert np.max(np.abs(a["wal_environment/vS"] - b["wal_environment/vS"])) < 0.1
+    with pytest.raises(ValueError, match="error_control"):
+        simulate(kernel, 1.0, error_control="bogus")
+
+
+def test_failure_reports_time_state_inputs(kernel):
+    with pytest.raises(IntegrationError) as info:
+        simulate(kernel, 50.0, parameters={"wal_environment/C_m": -1.0}, max_steps_per_segment=20000)
+    msg = str(info.value)
+    assert "at t =" in msg and "wal_environment/vS =" in msg and "wal_environment/I_HH" in msg
+    assert info.value.state and "wal_environment/vS" in info.value.state
+
+
+def test_reference_trace(kernel):
+    """CI check: regenerated kernels reproduce the stored independent reference (see make_references.py)."""
+    ref = np.load(REFERENCE / "shorten_fast.npz")
+    assert list(ref["state_names"]) == list(kernel.state_names)
+    r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10)
+    span = np.ptp(ref["states"], axis=0)
+    span[span == 0] = 1.0
+    err = np.max(np.abs(r.states - ref["states"]), axis=0) / span
+    worst = int(np.argmax(err))
+    assert err[worst] <= 1e-5, f"{kernel.state_names[worst]}: {err[worst]:.3g} of its range"
