@@ -9,6 +9,7 @@ no name in a CellML file can reach the Cython source as code.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from .c import comment_safe
 
@@ -205,7 +206,7 @@ def metadata(ir, generator: str) -> dict:
     indptr = jac.indptr(ir.n_states) if jac is not None else [0] * (ir.n_states + 1)
     return {
         "model": ir.name,
-        "source": ir.source,
+        "source": Path(ir.source).name,
         "generator": generator,
         "voi": {"name": ir.voi.qname, "units": ir.voi.units},
         "states": [{"name": v.qname, "units": v.units, "initial": v.value} for v in ir.states],
