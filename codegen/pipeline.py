@@ -22,9 +22,10 @@ from pathlib import Path
 
 from . import build
 from .errors import CellMLError
-from .lift import lift_model
-from .passes import DEFAULT_PASSES, run_passes
-from .printers import KernelSource, wrapper_source
+from .pass_order import DEFAULT_PASSES
+
+# The heavy stages (libcellml, sympy) are imported inside generate(), so a
+# cache hit in compile_model imports neither.
 
 log = logging.getLogger("myoforge.codegen")
 
@@ -72,6 +73,10 @@ def _as_list(x):
 def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None = None,
              passes=DEFAULT_PASSES) -> GeneratedSources:
     """Run stages 1-4 on ``path`` and return the printed sources."""
+    from .lift import lift_model
+    from .passes import run_passes
+    from .printers import KernelSource, wrapper_source
+
     timings: dict = {}
     t0 = time.perf_counter()
     ir = lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs))
@@ -105,7 +110,7 @@ def options_of(inputs, parameters, outputs, passes) -> dict:
 
 def model_files(path) -> list[Path]:
     """The model file and every file it imports (for the cache key)."""
-    from .frontend import scan_imports
+    from .xmlscan import scan_imports
 
     return [Path(path).resolve()] + scan_imports(Path(path))
 

@@ -23,7 +23,9 @@ PASSES = {
     "cse": eliminate_common_subexpressions,
     "rewrite_for_c": rewrite_for_c,
 }
-DEFAULT_PASSES = tuple(PASSES)
+from ..pass_order import DEFAULT_PASSES  # noqa: E402
+
+assert tuple(PASSES) == DEFAULT_PASSES
 
 
 def run_passes(ir, passes=DEFAULT_PASSES, timings: dict | None = None):

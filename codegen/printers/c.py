@@ -26,16 +26,16 @@ from sympy.printing.c import C99CodePrinter
 from ..functions import DZOverExpm1, IfElse, ZOverExpm1
 
 PREAMBLE = r"""
+#if defined(MYOFORGE_SIMD_MATH) && defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(__FAST_MATH__)
+/* glibc's <math.h> declares the libmvec vector variants of exp, log, pow, ...
+   (with GCC's simd attribute) only under __FAST_MATH__.  We want those
+   declarations, so gcc can vectorise the batch loops, without -ffast-math's
+   change of semantics: define the macro around the include only. */
+#define __FAST_MATH__ 1
 #include <math.h>
-
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(MYOFORGE_SIMD_MATH)
-/* glibc's libmvec provides vector variants of these; declaring them here lets
-   gcc vectorise the batch loops without -ffast-math. */
-__attribute__((simd("notinbranch"))) double exp(double);
-__attribute__((simd("notinbranch"))) double log(double);
-__attribute__((simd("notinbranch"))) double pow(double, double);
-__attribute__((simd("notinbranch"))) double sin(double);
-__attribute__((simd("notinbranch"))) double cos(double);
+#undef __FAST_MATH__
+#else
+#include <math.h>
 #endif
 
 #ifndef MF_HELPERS

@@ -1,0 +1,10 @@
+"""The canonical order of the IR passes (names only; see :mod:`.passes`)."""
+
+DEFAULT_PASSES = (
+    "fold_constants",
+    "fix_singularities",
+    "find_time_breakpoints",
+    "build_jacobian",
+    "cse",
+    "rewrite_for_c",
+)
