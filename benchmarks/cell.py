@@ -1,0 +1,121 @@
+"""Single-cell benchmark (issue: single-cell runtime).  One command:
+
+    python3 benchmarks/cell.py
+
+Shorten fast, 500 ms, the built-in 9-pulse stimulus, rtol 1e-6 and atol 1e-8:
+CPU seconds and max error against the stored reference trace
+(tests/reference/shorten_fast.npz; error of each state relative to that
+state's maximum magnitude, as the issue measured Myokit), for
+
+- myoforge LSODA (ODEPACK via SciPy) on the compiled kernels + analytic Jacobian;
+- Myokit's CVODES on the same CellML file, stimulus from a myokit.Protocol so
+  CVODES stops at the pulse edges (only if myokit is installed:
+  ``pip install myokit`` and ``apt-get install libsundials-dev``);
+- SciPy LSODA (odeint) on libcellml's generated Python code, the slow baseline,
+  also cut at the pulse edges.
+
+Ratios are against Myokit when it ran, else against the slow baseline.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.integrate import odeint
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+MODEL = ROOT / "cellml_models" / "shorten_fast.cellml"
+REF = np.load(ROOT / "tests" / "reference" / "shorten_fast.npz")
+EDGES = sorted({0.0, 500.0} | {50.0 * k for k in range(9)} | {50.0 * k + 0.5 for k in range(9)})
+RTOL, ATOL = 1e-6, 1e-8
+
+
+def error(states):
+    scale = np.max(np.abs(REF["states"]), axis=0)
+    scale[scale == 0] = 1.0
+    return float(np.max(np.abs(states - REF["states"]) / scale))
+
+
+def run_myoforge():
+    from myoforge.runtime import Kernel, simulate
+
+    k = Kernel("shorten_fast")
+    simulate(k, 10.0)  # warm-up (imports, first calls)
+    best = None
+    for _ in range(3):
+        t0 = time.process_time()
+        r = simulate(k, t_end=500.0, t_eval=REF["t"], rtol=RTOL, atol=ATOL)
+        cpu = time.process_time() - t0
+        best = cpu if best is None else min(best, cpu)
+    return best, error(r.states), r.stats
+
+
+def run_libcellml_python():
+    from libcellml_reference import LibcellmlModel
+
+    m = LibcellmlModel(MODEL)
+    t_out = REF["t"]
+    y = m.y0.copy()
+    rows = [y]
+    t0 = time.process_time()
+    for a, b in zip(EDGES[:-1], EDGES[1:]):
+        ts = np.concatenate([[a], t_out[(t_out > a) & (t_out <= b)]])
+        sol = odeint(lambda yy, t: m.rates(t, yy), y, ts, rtol=RTOL, atol=ATOL)
+        rows.extend(sol[1:])
+        y = sol[-1]
+    cpu = time.process_time() - t0
+    return cpu, error(np.array(rows))
+
+
+def run_myokit():
+    try:
+        import myokit
+        import myokit.formats.cellml as cellml
+    except ImportError:
+        return None
+    model = cellml.CellMLImporter().model(str(MODEL))
+    stim = model.get("wal_environment.I_HH")
+    stim.set_rhs(0)
+    stim.set_binding("pace")
+    proto = myokit.Protocol()
+    for k in range(9):
+        proto.schedule(150.0, 50.0 * k, 0.5)
+    sim = myokit.Simulation(model, proto)
+    sim.set_tolerance(ATOL, RTOL)
+    names = [s.qname() for s in model.states()]
+    order = [names.index(n.replace("/", ".")) for n in REF["state_names"]]
+    best, err = None, None
+    for _ in range(3):
+        sim.reset()
+        t0 = time.process_time()
+        d = sim.run(500.0 + 1e-9, log=myokit.LOG_STATE, log_times=REF["t"])
+        cpu = time.process_time() - t0
+        states = np.array([d[names[i]] for i in order]).T
+        best = cpu if best is None else min(best, cpu)
+        err = error(states)
+    return best, err
+
+
+def main():
+    rows = []
+    cpu, err, stats = run_myoforge()
+    rows.append(("myoforge LSODA, compiled kernels + analytic Jacobian", cpu, err))
+    mk = run_myokit()
+    if mk is not None:
+        rows.append(("Myokit CVODES (protocol edges)", *mk))
+    rows.append(("SciPy LSODA on libcellml's Python code", *run_libcellml_python()))
+    base_name, base_cpu = (rows[1][0], rows[1][1])
+    print(f"Shorten fast, 500 ms, 9 pulses, rtol {RTOL}, atol {ATOL}; error = max over states of |x - ref| / max|ref|")
+    if mk is None:
+        print("(Myokit not installed: pip install myokit; apt-get install libsundials-dev)")
+    print(f"{'backend':55s} {'CPU s':>8s} {'max error':>10s} {'speed-up vs ' + base_name.split()[0]:>22s}")
+    for name, c, e in rows:
+        print(f"{name:55s} {c:8.3f} {e:10.2e} {base_cpu / c:21.1f}x")
+    print(f"myoforge statistics: {stats}")
+
+
+if __name__ == "__main__":
+    main()
