@@ -23,7 +23,7 @@ import re
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
-from ..functions import DZOverExpm1, IfElse, ZOverExpm1
+from ..ir import dependency_order
 
 PREAMBLE = r"""
 #if defined(MYOFORGE_SIMD_MATH) && defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(__FAST_MATH__)
@@ -142,20 +142,6 @@ def _is_logical(expr) -> bool:
     )
 
 
-def _closure(definitions, roots):
-    defined = {s: i for i, (s, _) in enumerate(definitions)}
-    needed: set[int] = set()
-    stack = [s for e in roots for s in e.free_symbols]
-    while stack:
-        s = stack.pop()
-        i = defined.get(s)
-        if i is None or i in needed:
-            continue
-        needed.add(i)
-        stack.extend(definitions[i][1].free_symbols)
-    return [definitions[i] for i in sorted(needed)]
-
-
 class KernelSource:
     """Prints all kernels of one IR.  ``prefix`` names the C functions."""
 
@@ -192,7 +178,7 @@ class KernelSource:
     def _body(self, results, batch: bool, indent: str):
         """Lines computing ``results`` = [(lhs C text template, expr)]."""
         printer = CKernelPrinter(self._map(batch))
-        defs = _closure(self._definitions(), [e for _, e in results])
+        defs = dependency_order(self._definitions(), [e for _, e in results])
         lines = []
         for s, e in defs:
             ctype = "const int" if _is_logical(e) else "const double"
