@@ -13,7 +13,7 @@ import math
 import libcellml
 import sympy as sp
 
-from .errors import CellMLError, UnsupportedModelError
+from .errors import CellMLError, Issue, UnsupportedModelError
 from .functions import Exp, IfElse
 from .frontend import AnalysedModel, analyse_model, find_variable
 from .ir import ModelIR, Var, dependency_order, topological_sort
@@ -290,8 +290,9 @@ def _lift_equations(analysed: AnalysedModel):
         val = _initial_value(av, lifter, numeric, file)
         if val is None:
             raise CellMLError(
-                f"{file}: state has no initial value",
-                [],
+                f"{file}: variable '{var.name}' in component '{var.component}' is a state "
+                "(it has an ODE) but has no initial value",
+                [Issue("error", "state without initial value", file, var.component, var.name)],
             )
         states[k] = Var(var.qname, var.units, "state", val)
         meta[var.symbol] = states[k]

@@ -151,10 +151,10 @@ def simulate(
     wall0 = _time.perf_counter()
     cpu0 = _time.process_time()
 
+    constant_inputs = all(pr.piecewise_constant for pr in proto_list)
     for s in range(len(edges) - 1):
         a, b = float(edges[s]), float(edges[s + 1])
         lo, hi = a + 1e-9 * (b - a), b - 1e-9 * (b - a)
-        constant_inputs = all(pr.piecewise_constant for pr in proto_list)
         if constant_inputs:
             mid = 0.5 * (a + b)
             for k, pr in enumerate(proto_list):
