@@ -95,9 +95,17 @@ def test_failure_reports_time_state_inputs(kernel):
     assert info.value.state and "wal_environment/vS" in info.value.state
 
 
-def test_reference_trace(kernel):
-    """CI check: regenerated kernels reproduce the stored independent reference (see make_references.py)."""
-    ref = np.load(REFERENCE / "shorten_fast.npz")
+@pytest.mark.parametrize("name", ["shorten_fast", "shorten_slow"])
+def test_reference_trace(name, shorten_module):
+    """CI check: kernels regenerated from the CellML file reproduce the stored independent reference
+    (libcellml's Python code + Radau; see tests/reference/make_references.py)."""
+    from conftest import ROOT, compiled
+
+    if name == "shorten_fast":
+        kernel = Kernel(shorten_module)
+    else:
+        kernel = Kernel(compiled(ROOT / "cellml_models" / f"{name}.cellml", inputs=["wal_environment/I_HH"]))
+    ref = np.load(REFERENCE / f"{name}.npz")
     assert list(ref["state_names"]) == list(kernel.state_names)
     r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10)
     span = np.ptp(ref["states"], axis=0)

@@ -31,12 +31,10 @@ from libcellml_reference import LibcellmlModel  # noqa: E402
 
 ROOT = HERE.parent.parent
 
+SHORTEN_EDGES = sorted({0.0, 500.0} | {50.0 * k for k in range(9)} | {50.0 * k + 0.5 for k in range(9)})
 CASES = {
-    "shorten_fast": dict(
-        file=ROOT / "cellml_models" / "shorten_fast.cellml",
-        t_end=500.0, dt=0.1,
-        edges=sorted({0.0, 500.0} | {50.0 * k for k in range(9)} | {50.0 * k + 0.5 for k in range(9)}),
-    ),
+    name: dict(file=ROOT / "cellml_models" / f"{name}.cellml", t_end=500.0, dt=0.1, edges=SHORTEN_EDGES)
+    for name in ("shorten_fast", "shorten_slow")
 }
 
 
