@@ -13,6 +13,34 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 
+def _find_include(*names):
+    """The first include root holding all of ``names`` (relative header paths), or None."""
+    roots = [os.environ.get("SUNDIALS_DIR", "") + "/include", "/usr/include", "/usr/local/include"]
+    if os.environ.get("CONDA_PREFIX"):
+        roots.append(os.environ["CONDA_PREFIX"] + "/include")
+    for root in roots:
+        if all(os.path.exists(os.path.join(root, n)) for n in names):
+            return root
+    return None
+
+
+def cvode_extension():
+    """The optional CVODE + KLU backend, if SUNDIALS (with KLU) is installed (Debian: libsundials-dev)."""
+    sundials = _find_include("cvode/cvode.h", "sunlinsol/sunlinsol_klu.h")
+    klu = _find_include("suitesparse/klu.h")
+    if sundials is None or klu is None or os.environ.get("MYOFORGE_NO_CVODE"):
+        print("myoforge build: SUNDIALS with KLU not found; building without the CVODE backend", flush=True)
+        return None
+    print(f"myoforge build: CVODE + KLU backend from {sundials}", flush=True)
+    return Extension(
+        "myoforge.runtime._cvode",
+        ["runtime/_cvode.pyx", "runtime/cvode_solver.c"],
+        include_dirs=["runtime", sundials, os.path.join(klu, "suitesparse")],
+        libraries=["sundials_cvode", "sundials_nvecserial", "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"],
+        extra_compile_args=["-O2"],
+    )
+
+
 class BuildKernels(build_ext):
     def run(self):
         from Cython.Build import cythonize
@@ -29,6 +57,9 @@ class BuildKernels(build_ext):
                 extra_compile_args=list(codegen.build.kernel_cflags()),
                 libraries=["mvec", "m"],
             ))
+        cvode = cvode_extension()
+        if cvode is not None:
+            exts.append(cvode)
         self.extensions = cythonize(exts, language_level=3, quiet=True,
                                     build_dir=os.path.join(gen_dir, "cython"))
         for ext in self.extensions:  # what setuptools' finalize_options does per extension

@@ -14,7 +14,8 @@ state's maximum magnitude, as the issue measured Myokit), for
 - SciPy LSODA (odeint) on libcellml's generated Python code, the slow baseline,
   also cut at the pulse edges.
 
-Ratios are against Myokit when it ran, else against the slow baseline.
+and myoforge's own CVODE + KLU backend (if built).  Ratios are against Myokit
+when it ran, else against the slow baseline.
 """
 from __future__ import annotations
 
@@ -39,15 +40,15 @@ def error(states):
     return float(np.max(np.abs(states - REF["states"]) / scale))
 
 
-def run_myoforge():
+def run_myoforge(backend):
     from myoforge.runtime import Kernel, simulate
 
     k = Kernel("shorten_fast")
-    simulate(k, 10.0)  # warm-up (imports, first calls)
+    simulate(k, 10.0, backend=backend)  # warm-up (imports, first calls)
     best = None
     for _ in range(3):
         t0 = time.process_time()
-        r = simulate(k, t_end=500.0, t_eval=REF["t"], rtol=RTOL, atol=ATOL)
+        r = simulate(k, t_end=500.0, t_eval=REF["t"], rtol=RTOL, atol=ATOL, backend=backend)
         cpu = time.process_time() - t0
         best = cpu if best is None else min(best, cpu)
     return best, error(r.states), r.stats
@@ -100,21 +101,30 @@ def run_myokit():
 
 
 def main():
+    from myoforge.runtime.cell import cvode_available
+
     rows = []
-    cpu, err, stats = run_myoforge()
-    rows.append(("myoforge LSODA, compiled kernels + analytic Jacobian", cpu, err))
+    all_stats = {}
+    if cvode_available():
+        cpu, err, all_stats["cvode"] = run_myoforge("cvode")
+        rows.append(("myoforge CVODE+KLU in C, analytic sparse Jacobian", cpu, err))
+    cpu, err, all_stats["lsoda"] = run_myoforge("lsoda")
+    rows.append(("myoforge LSODA (SciPy), compiled kernels + Jacobian", cpu, err))
     mk = run_myokit()
     if mk is not None:
-        rows.append(("Myokit CVODES (protocol edges)", *mk))
+        rows.insert(0, ("Myokit CVODES (protocol edges)", *mk))
     rows.append(("SciPy LSODA on libcellml's Python code", *run_libcellml_python()))
-    base_name, base_cpu = (rows[1][0], rows[1][1])
+    if not cvode_available():
+        print("(CVODE backend not built: apt-get install libsundials-dev, then reinstall myoforge)")
+    base_name, base_cpu = (rows[0][0], rows[0][1]) if mk is not None else (rows[-1][0], rows[-1][1])
     print(f"Shorten fast, 500 ms, 9 pulses, rtol {RTOL}, atol {ATOL}; error = max over states of |x - ref| / max|ref|")
     if mk is None:
         print("(Myokit not installed: pip install myokit; apt-get install libsundials-dev)")
     print(f"{'backend':55s} {'CPU s':>8s} {'max error':>10s} {'speed-up vs ' + base_name.split()[0]:>22s}")
     for name, c, e in rows:
         print(f"{name:55s} {c:8.3f} {e:10.2e} {base_cpu / c:21.1f}x")
-    print(f"myoforge statistics: {stats}")
+    for name, st in all_stats.items():
+        print(f"myoforge {name} statistics: {st}")
 
 
 if __name__ == "__main__":

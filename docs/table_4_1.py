@@ -37,7 +37,7 @@ def trace(kernel, dt, atol, restart_every_step):
     else:
         proto = stim
     r = simulate(kernel, 5.0, t_eval=SAMPLE, inputs={"wal_environment/I_HH": proto}, error_control="absolute",
-                 atol=atol, max_steps_per_segment=999 if restart_every_step else 500000)
+                 atol=atol, max_steps_per_segment=999 if restart_every_step else 500000, backend="lsoda")
     return r["wal_environment/vS"]
 
 

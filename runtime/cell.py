@@ -24,6 +24,7 @@ from .protocols import Builtin, Constant, Protocol
 from .results import CellResult
 
 ERROR_CONTROLS = ("mixed", "absolute", "relative")
+BACKENDS = ("auto", "lsoda", "cvode")
 
 
 def default_inputs(kernel: Kernel, parameters=None) -> dict:
@@ -79,6 +80,7 @@ def simulate(
     error_control: str = "mixed",
     max_step: float = 0.0,
     max_steps_per_segment: int = 500000,
+    backend: str = "auto",
     progress: bool = False,
 ) -> CellResult:
     """Integrate one cell of ``kernel`` (a :class:`Kernel`, module or bundled name).
@@ -102,6 +104,12 @@ def simulate(
         a positive weight for states that are 0).
     max_step:
         Largest step (0: no limit).
+    backend:
+        ``"lsoda"`` (ODEPACK LSODA via SciPy: Adams/BDF switching as in the
+        thesis, always available, the RHS called from Python), ``"cvode"``
+        (SUNDIALS CVODE BDF + KLU on the sparse analytic Jacobian, all in C;
+        built when SUNDIALS is found) or ``"auto"`` (CVODE where it is built
+        and the inputs allow it, else LSODA).  ``benchmarks/cell.py`` compares them.
     """
     if not isinstance(kernel, Kernel):
         kernel = Kernel(kernel)
@@ -135,6 +143,32 @@ def simulate(
     rtol_v, atol_v = _tolerances(kernel, rtol, atol, error_control)
 
     edges = _segments(t0, t_end, proto_list)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        uniform_rtol = bool(np.all(rtol_v == rtol_v[0]))
+        backend = "cvode" if cvode_available() and _cvode_inputs(proto_list) and uniform_rtol else "lsoda"
+    wall0 = _time.perf_counter()
+    cpu0 = _time.process_time()
+    integrate = _integrate_cvode if backend == "cvode" else _integrate_lsoda
+    states_out, stats = integrate(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
+                                  max_steps_per_segment, progress and sys.stderr.isatty())
+    stats["backend"] = backend
+    stats["cpu_seconds"] = _time.process_time() - cpu0
+    stats["wall_seconds"] = _time.perf_counter() - wall0
+
+    inputs_out = np.empty((len(t_eval), len(proto_list)))
+    outputs_out = np.empty((len(t_eval), len(kernel.output_names)))
+    for i, t in enumerate(t_eval):
+        for k, pr in enumerate(proto_list):
+            inputs_out[i, k] = pr.value(t)
+        mod.outputs(t, states_out[i], p, inputs_out[i], outputs_out[i])
+    return CellResult(kernel, t_eval, states_out, outputs_out, inputs_out, p.copy(), stats)
+
+
+def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress):
+    """ODEPACK LSODA (scipy odeint), restarted on every segment; the RHS is a Python callable."""
+    mod = kernel.module
     n = kernel.n_states
     u = np.zeros(len(proto_list))
     dydt = np.empty(n)
@@ -143,14 +177,11 @@ def simulate(
     states_out = np.empty((len(t_eval), n))
     stats = {"steps": 0, "rhs_evaluations": 0, "jacobian_evaluations": 0, "lu_factorisations": 0,
              "segments": 0, "method_switches": 0}
-    last_seen = [t0, y]
+    last_seen = [edges[0], y]
     out_k = 0
-    if t_eval[0] == t0:
+    if t_eval[0] == edges[0]:
         states_out[0] = y
         out_k = 1
-    wall0 = _time.perf_counter()
-    cpu0 = _time.process_time()
-
     constant_inputs = all(pr.piecewise_constant for pr in proto_list)
     for s in range(len(edges) - 1):
         a, b = float(edges[s]), float(edges[s + 1])
@@ -188,10 +219,11 @@ def simulate(
         if times[-1] != b:
             times = np.append(times, b)
         sol, info = odeint(f, y, times, Dfun=jf, tfirst=True, rtol=rtol_v, atol=atol_v, hmax=max_step,
-                           mxstep=max_steps_per_segment, full_output=True, printmessg=False)
+                           mxstep=max_steps, full_output=True, printmessg=False)
         ok = info["message"].startswith("Integration successful")
         if not ok or not np.all(np.isfinite(sol[-1])):
-            _raise_failure(kernel, info, sol, times, last_seen, p, u)
+            t_fail = float(info["tcur"][-1]) if len(info.get("tcur", [])) else a
+            _raise_failure(kernel, f"LSODA failed: {info['message']}", t_fail, last_seen, p, u)
         stats["steps"] += int(info["nst"][-1])
         stats["rhs_evaluations"] += int(info["nfe"][-1])
         stats["jacobian_evaluations"] += int(info["nje"][-1])
@@ -203,34 +235,76 @@ def simulate(
             states_out[out_k:k_end] = sol[1:1 + n_new]
         out_k = k_end
         y = sol[-1].copy()
-        if progress and sys.stderr.isatty():
-            print(f"\r  t = {b:.6g} / {t_end:.6g} {kernel.units.get(kernel.voi_name, '')}", end="", file=sys.stderr)
-    if progress and sys.stderr.isatty():
+        _progress(kernel, b, edges[-1], progress)
+    _progress(kernel, None, None, progress)
+    return states_out, stats
+
+
+def _progress(kernel, t, t_end, on):
+    if not on:
+        return
+    if t is None:
         print(file=sys.stderr)
-    stats["cpu_seconds"] = _time.process_time() - cpu0
-    stats["wall_seconds"] = _time.perf_counter() - wall0
-
-    inputs_out = np.empty((len(t_eval), len(proto_list)))
-    outputs_out = np.empty((len(t_eval), len(kernel.output_names)))
-    for i, t in enumerate(t_eval):
-        for k, pr in enumerate(proto_list):
-            inputs_out[i, k] = pr.value(t)
-        mod.outputs(t, states_out[i], p, inputs_out[i], outputs_out[i])
-    return CellResult(kernel, t_eval, states_out, outputs_out, inputs_out, p.copy(), stats)
+    else:
+        print(f"\r  t = {t:.6g} / {t_end:.6g} {kernel.units.get(kernel.voi_name, '')}", end="", file=sys.stderr)
 
 
-def _raise_failure(kernel, info, sol, times, last_seen, p, u):
-    t_fail = float(info["tcur"][-1]) if len(info.get("tcur", [])) else float(times[0])
-    good = [row for row in sol if np.all(np.isfinite(row))]
-    y_last = np.array(last_seen[1], dtype=float) if last_seen[1] is not None else good[-1]
-    if not np.all(np.isfinite(y_last)) and good:
-        y_last = good[-1]
+def cvode_available() -> bool:
+    """Whether the CVODE + KLU backend was built (SUNDIALS found at build time)."""
+    try:
+        from . import _cvode  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _cvode_inputs(proto_list):
+    """'builtin', 'segments' or None (a protocol the C backend cannot evaluate)."""
+    if all(pr.piecewise_constant for pr in proto_list):
+        return "segments"
+    if all(isinstance(pr, Builtin) for pr in proto_list):
+        return "builtin"
+    return None
+
+
+def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress):
+    """SUNDIALS CVODE (BDF) with KLU on the analytic CSR Jacobian, entirely in C."""
+    if not cvode_available():
+        raise ValueError("the CVODE backend was not built (install SUNDIALS with KLU, e.g. Debian's "
+                         "libsundials-dev, and reinstall myoforge); use backend='lsoda'")
+    from . import _cvode
+
+    mode = _cvode_inputs(proto_list)
+    if mode is None:
+        raise ValueError("backend='cvode' takes piecewise-constant protocols or the model's built-in inputs; "
+                         "use backend='lsoda' for Function protocols")
+    if np.any(np.asarray(rtol_v) != rtol_v[0]):
+        raise ValueError("backend='cvode' takes a scalar rtol (atol may be per state)")
+    u_seg = None
+    if mode == "segments" and proto_list:
+        mids = 0.5 * (edges[:-1] + edges[1:])
+        u_seg = np.array([[pr.value(m) for pr in proto_list] for m in mids])
+    states_out, y_last, stats, failure = _cvode.solve(
+        kernel.module, np.ascontiguousarray(y), np.ascontiguousarray(p), u_seg, mode == "builtin",
+        np.ascontiguousarray(edges, dtype=float), np.ascontiguousarray(t_eval), float(rtol_v[0]),
+        np.ascontiguousarray(atol_v), float(max_step), int(max_steps))
+    if failure is not None:
+        t_fail, message = failure
+        u = np.array([pr.value(t_fail) for pr in proto_list])
+        _raise_failure(kernel, f"CVODE failed: {message}", t_fail, [t_fail, y_last], p, u)
+    stats["method_switches"] = 0
+    return states_out, stats
+
+
+def _raise_failure(kernel, message, t_fail, last_seen, p, u):
+    y_last = np.array(last_seen[1], dtype=float)
     rates = kernel.module.rhs(float(last_seen[0]), y_last, p, u)
     bad = [kernel.state_names[i] for i in range(kernel.n_states) if not np.isfinite(rates[i])]
-    culprit = f"d({bad[0]})/dt" if bad else None
-    if not bad:
+    if bad:
+        culprit = f"d({bad[0]})/dt"
+    else:
         big = int(np.argmax(np.abs(rates)))
         culprit = f"none non-finite; largest rate d({kernel.state_names[big]})/dt = {rates[big]:.3g}"
     state = dict(zip(kernel.state_names, y_last))
     inputs = dict(zip(kernel.input_names, u))
-    raise IntegrationError(f"{kernel.name}: LSODA failed: {info['message']}", t_fail, state, inputs, culprit)
+    raise IntegrationError(f"{kernel.name}: {message}", t_fail, state, inputs, culprit)

@@ -70,6 +70,6 @@ class CellResult:
         if extra and extra in self.names():
             line += f"; max {extra} = {np.max(self[extra]):.4g} {self.units(extra)}"
         s = self.stats
-        line += (f"; {s.get('steps', 0)} steps, {s.get('rhs_evaluations', 0)} RHS, "
+        line += (f"; {s.get('backend', '?')}: {s.get('steps', 0)} steps, {s.get('rhs_evaluations', 0)} RHS, "
                  f"{s.get('jacobian_evaluations', 0)} Jacobian evaluations, {s.get('cpu_seconds', 0):.3f} s CPU")
         return line

@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from myoforge.runtime import IntegrationError, Kernel, PulseTimes, PulseTrain, simulate
+from myoforge.runtime.cell import cvode_available
 
 REFERENCE = Path(__file__).parent / "reference"
+needs_cvode = pytest.mark.skipif(not cvode_available(), reason="CVODE backend not built (no SUNDIALS with KLU)")
+BACKEND_PARAMS = ["lsoda", pytest.param("cvode", marks=needs_cvode)]
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +43,13 @@ def test_first_ap_peak(kernel):
     assert r.t[i] == pytest.approx(0.66, abs=0.01)
 
 
-def test_protocol_equals_builtin(kernel, run500):
+@pytest.mark.parametrize("backend", BACKEND_PARAMS)
+def test_protocol_equals_builtin(kernel, backend):
+    builtin = simulate(kernel, 500.0, dt_out=0.01, rtol=1e-6, atol=1e-8, backend=backend)
     pulses = PulseTrain(amplitude=150.0, width=0.5, period=50.0, start=0.0, count=9)
-    r = simulate(kernel, 500.0, dt_out=0.01, rtol=1e-6, atol=1e-8, inputs={"wal_environment/I_HH": pulses})
-    np.testing.assert_allclose(r.states, run500.states, rtol=1e-9, atol=1e-9)
+    r = simulate(kernel, 500.0, dt_out=0.01, rtol=1e-6, atol=1e-8, inputs={"wal_environment/I_HH": pulses},
+                 backend=backend)
+    np.testing.assert_allclose(r.states, builtin.states, rtol=1e-9, atol=1e-9)
     assert np.max(r["wal_environment/I_HH"]) == 150.0
 
 
@@ -87,16 +93,19 @@ def test_error_control_modes(kernel):
         simulate(kernel, 1.0, error_control="bogus")
 
 
-def test_failure_reports_time_state_inputs(kernel):
+@pytest.mark.parametrize("backend", BACKEND_PARAMS)
+def test_failure_reports_time_state_inputs(kernel, backend):
     with pytest.raises(IntegrationError) as info:
-        simulate(kernel, 50.0, parameters={"wal_environment/C_m": -1.0}, max_steps_per_segment=20000)
+        simulate(kernel, 50.0, parameters={"wal_environment/C_m": -1.0}, max_steps_per_segment=20000,
+                 backend=backend)
     msg = str(info.value)
     assert "at t =" in msg and "wal_environment/vS =" in msg and "wal_environment/I_HH" in msg
     assert info.value.state and "wal_environment/vS" in info.value.state
 
 
+@pytest.mark.parametrize("backend", BACKEND_PARAMS)
 @pytest.mark.parametrize("name", ["shorten_fast", "shorten_slow"])
-def test_reference_trace(name, shorten_module):
+def test_reference_trace(name, backend, shorten_module):
     """CI check: kernels regenerated from the CellML file reproduce the stored independent reference
     (libcellml's Python code + Radau; see tests/reference/make_references.py)."""
     from conftest import ROOT, compiled
@@ -107,7 +116,8 @@ def test_reference_trace(name, shorten_module):
         kernel = Kernel(compiled(ROOT / "cellml_models" / f"{name}.cellml", inputs=["wal_environment/I_HH"]))
     ref = np.load(REFERENCE / f"{name}.npz")
     assert list(ref["state_names"]) == list(kernel.state_names)
-    r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10)
+    r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend=backend)
+    assert r.stats["backend"] == backend
     span = np.ptp(ref["states"], axis=0)
     span[span == 0] = 1.0
     err = np.max(np.abs(r.states - ref["states"]), axis=0) / span

@@ -83,7 +83,7 @@ def _cmd_simulate_cell(args):
         inputs[target] = parse_protocol(args.protocol)
     dt_out = args.dt_out or args.duration / 20000.0
     result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
-                      atol=args.atol, max_step=args.max_step, progress=True)
+                      atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True)
     a2 = next((n for n in kernel.state_names if n.endswith("/A_2")), None)
     print(result.summary(extra=a2))
     if args.save:
@@ -129,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rtol", type=float, default=1e-6)
     s.add_argument("--atol", type=float, default=1e-8)
     s.add_argument("--max-step", type=float, default=0.0)
+    s.add_argument("--backend", choices=("auto", "lsoda", "cvode"), default="auto",
+                   help="auto: CVODE+KLU in C where built, else LSODA (SciPy)")
     s.add_argument("--plot", default=None, metavar="PNG")
     s.add_argument("--save", default=None, metavar="NPZ|CSV")
     _roles(s)

@@ -1,0 +1,81 @@
+# cython: language_level=3, boundscheck=False, wraparound=False
+"""Thin wrapper of cvode_solver.c: takes a kernel module's C capsules, no Python in the loop."""
+import numpy as np
+
+from cpython.pycapsule cimport PyCapsule_GetPointer
+
+cdef extern from "cvode_solver.h" nogil:
+    ctypedef void (*mf_rhs_fn)(double, const double *, const double *, const double *, double *)
+    ctypedef void (*mf_jac_fn)(double, const double *, const double *, const double *, double *)
+    ctypedef void (*mf_inputs_fn)(double, const double *, double *)
+    ctypedef struct mf_problem:
+        mf_rhs_fn rhs
+        mf_jac_fn jac
+        mf_inputs_fn inputs
+        int n, nnz, n_inputs
+        const int *indptr
+        const int *indices
+        const double *p
+        double *u
+        const double *u_seg
+        int n_edges
+        const double *edges
+        int n_out
+        const double *t_out
+        double rtol
+        const double *atol
+        double max_step
+        long max_steps
+    int MF_N_STATS
+    int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long *stats,
+                       double *t_fail, char *message, int message_len)
+
+STAT_NAMES = ("steps", "rhs_evaluations", "jacobian_evaluations", "lu_factorisations",
+              "error_test_failures", "nonlinear_convergence_failures", "segments")
+
+
+def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin_inputs, const double[::1] edges,
+          const double[::1] t_out, double rtol, const double[::1] atol, double max_step, long max_steps):
+    """Integrate; returns (states at t_out, last state, stats dict, None) or (..., (t_fail, message))."""
+    caps = module.c_functions()
+    cdef mf_problem pb
+    cdef int n = module.N_STATES
+    cdef int n_inputs = module.N_INPUTS
+    cdef const int[::1] indptr = np.ascontiguousarray(module.JAC_INDPTR, dtype=np.int32)
+    cdef const int[::1] indices = np.ascontiguousarray(module.JAC_INDICES, dtype=np.int32) if module.JAC_NNZ else np.zeros(1, np.int32)
+    cdef double[::1] u = np.zeros(max(n_inputs, 1))
+    cdef double[:, ::1] useg = np.ascontiguousarray(u_seg, dtype=float) if u_seg is not None else np.zeros((1, 1))
+    cdef double[::1] y = np.array(y0, dtype=float)
+    out = np.empty((t_out.shape[0], n))
+    cdef double[:, ::1] yo = out
+    cdef const double[::1] pp = p if p.shape[0] else np.zeros(1)
+    cdef long stats[16]
+    cdef double t_fail = 0.0
+    cdef char msg[256]
+    pb.rhs = <mf_rhs_fn>PyCapsule_GetPointer(caps["rhs"], b"myoforge.rhs")
+    pb.jac = <mf_jac_fn>PyCapsule_GetPointer(caps["jac"], b"myoforge.jac")
+    pb.inputs = <mf_inputs_fn>PyCapsule_GetPointer(caps["inputs_default"], b"myoforge.inputs_default") if builtin_inputs else NULL
+    pb.n = n
+    pb.nnz = module.JAC_NNZ
+    pb.n_inputs = n_inputs
+    pb.indptr = &indptr[0]
+    pb.indices = &indices[0]
+    pb.p = &pp[0]
+    pb.u = &u[0]
+    pb.u_seg = &useg[0, 0] if u_seg is not None and n_inputs else NULL
+    pb.n_edges = edges.shape[0]
+    pb.edges = &edges[0]
+    pb.n_out = t_out.shape[0]
+    pb.t_out = &t_out[0] if t_out.shape[0] else NULL
+    pb.rtol = rtol
+    pb.atol = &atol[0]
+    pb.max_step = max_step
+    pb.max_steps = max_steps
+    cdef int status
+    with nogil:
+        status = mf_cvode_solve(&pb, &y[0], &yo[0, 0] if t_out.shape[0] else NULL, stats, &t_fail, msg, 256)
+    result_stats = {name: int(stats[i]) for i, name in enumerate(STAT_NAMES)}
+    if status < 0:
+        raise RuntimeError("CVODE set-up failed: " + msg.decode())
+    failure = (t_fail, msg.decode()) if status else None
+    return out, np.asarray(y), result_stats, failure

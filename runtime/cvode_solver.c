@@ -1,0 +1,146 @@
+/* C-level stiff backend: SUNDIALS CVODE (BDF, Newton) with the KLU sparse
+   direct solver on a myoforge kernel's analytic CSR Jacobian.  No Python in
+   the loop: the kernel's C functions are called directly.
+
+   The span is cut at `edges`; CVODE is re-initialised at each edge (so no
+   step straddles a stimulus edge), with a stop time at the segment's end.
+   Inputs are either constant per segment (`u_seg`), or the kernel's built-in
+   input function evaluated at t clipped strictly inside the segment. */
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#include <cvode/cvode.h>
+#include <nvector/nvector_serial.h>
+#include <sunlinsol/sunlinsol_klu.h>
+#include <sunmatrix/sunmatrix_sparse.h>
+
+#include "cvode_solver.h"
+
+typedef struct {
+    mf_rhs_fn rhs;
+    mf_jac_fn jac;
+    mf_inputs_fn inputs;
+    const double *p;
+    double *u;
+    double lo, hi;
+    const int *indptr, *indices;
+    int n, nnz;
+} mf_data;
+
+static void set_inputs(mf_data *d, double t)
+{
+    if (d->inputs) {
+        double tc = t < d->lo ? d->lo : (t > d->hi ? d->hi : t);
+        d->inputs(tc, d->p, d->u);
+    }
+}
+
+static int f_cb(sunrealtype t, N_Vector y, N_Vector ydot, void *user)
+{
+    mf_data *d = (mf_data *)user;
+    set_inputs(d, t);
+    double *out = N_VGetArrayPointer(ydot);
+    d->rhs(t, N_VGetArrayPointer(y), d->p, d->u, out);
+    for (int i = 0; i < d->n; ++i)
+        if (!isfinite(out[i])) return 1; /* recoverable: CVODE cuts the step */
+    return 0;
+}
+
+static int jac_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J, void *user,
+                  N_Vector t1, N_Vector t2, N_Vector t3)
+{
+    (void)fy; (void)t1; (void)t2; (void)t3;
+    mf_data *d = (mf_data *)user;
+    sunindextype *ptr = SM_INDEXPTRS_S(J), *idx = SM_INDEXVALS_S(J);
+    for (int i = 0; i <= d->n; ++i) ptr[i] = d->indptr[i];
+    for (int k = 0; k < d->nnz; ++k) idx[k] = d->indices[k];
+    set_inputs(d, t);
+    d->jac(t, N_VGetArrayPointer(y), d->p, d->u, SM_DATA_S(J));
+    return 0;
+}
+
+int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF_N_STATS],
+                   double *t_fail, char *message, int message_len)
+{
+    int n = pb->n, status = 0;
+    SUNContext ctx = NULL;
+    void *mem = NULL;
+    N_Vector yv = NULL, atol = NULL;
+    SUNMatrix A = NULL;
+    SUNLinearSolver LS = NULL;
+    mf_data d = {pb->rhs, pb->jac, pb->inputs, pb->p, pb->u, 0.0, 0.0, pb->indptr, pb->indices, n, pb->nnz};
+    memset(stats, 0, sizeof(long) * MF_N_STATS);
+    message[0] = '\0';
+    *t_fail = pb->edges[0];
+
+#define CHECK(call, what) do { int _f = (call); if (_f < 0) { snprintf(message, message_len, "%s failed (flag %d)", what, _f); status = -1; goto done; } } while (0)
+    if (SUNContext_Create(NULL, &ctx) != 0) { snprintf(message, message_len, "SUNContext_Create failed"); return -1; }
+    yv = N_VMake_Serial(n, y, ctx);
+    atol = N_VNew_Serial(n, ctx);
+    if (!yv || !atol) { snprintf(message, message_len, "cannot allocate vectors"); status = -1; goto done; }
+    for (int i = 0; i < n; ++i) NV_Ith_S(atol, i) = pb->atol[i];
+    mem = CVodeCreate(CV_BDF, ctx);
+    if (!mem) { snprintf(message, message_len, "CVodeCreate failed"); status = -1; goto done; }
+    CHECK(CVodeInit(mem, f_cb, pb->edges[0], yv), "CVodeInit");
+    CHECK(CVodeSVtolerances(mem, pb->rtol, atol), "CVodeSVtolerances");
+    CHECK(CVodeSetUserData(mem, &d), "CVodeSetUserData");
+    A = SUNSparseMatrix(n, n, pb->nnz > 0 ? pb->nnz : 1, CSR_MAT, ctx);
+    LS = SUNLinSol_KLU(yv, A, ctx);
+    if (!A || !LS) { snprintf(message, message_len, "cannot create the KLU solver"); status = -1; goto done; }
+    CHECK(CVodeSetLinearSolver(mem, LS, A), "CVodeSetLinearSolver");
+    CHECK(CVodeSetJacFn(mem, jac_cb), "CVodeSetJacFn");
+    CHECK(CVodeSetMaxNumSteps(mem, pb->max_steps), "CVodeSetMaxNumSteps");
+    if (pb->max_step > 0) CHECK(CVodeSetMaxStep(mem, pb->max_step), "CVodeSetMaxStep");
+
+    int k_out = 0;
+    while (k_out < pb->n_out && pb->t_out[k_out] <= pb->edges[0]) {
+        memcpy(y_out + (size_t)k_out * n, y, sizeof(double) * n);
+        ++k_out;
+    }
+    for (int s = 0; s + 1 < pb->n_edges; ++s) {
+        double a = pb->edges[s], b = pb->edges[s + 1], t = a;
+        d.lo = a + 1e-9 * (b - a);
+        d.hi = b - 1e-9 * (b - a);
+        if (pb->u_seg) memcpy(d.u, pb->u_seg + (size_t)s * pb->n_inputs, sizeof(double) * pb->n_inputs);
+        if (s > 0) CHECK(CVodeReInit(mem, a, yv), "CVodeReInit");
+        CHECK(CVodeSetStopTime(mem, b), "CVodeSetStopTime");
+        for (;;) {
+            int has_out = k_out < pb->n_out && pb->t_out[k_out] <= b;
+            double tout = has_out ? pb->t_out[k_out] : b;
+            int flag = CVode(mem, tout, yv, &t, CV_NORMAL);
+            if (flag < 0) {
+                snprintf(message, message_len, "%s", CVodeGetReturnFlagName(flag));
+                *t_fail = t;
+                status = 1;
+                goto segment_stats;
+            }
+            if (has_out) {
+                memcpy(y_out + (size_t)k_out * n, y, sizeof(double) * n);
+                ++k_out;
+            }
+            if (tout >= b) break;
+        }
+    segment_stats:
+        {
+            long v;
+            CVodeGetNumSteps(mem, &v); stats[0] += v;
+            CVodeGetNumRhsEvals(mem, &v); stats[1] += v;
+            CVodeGetNumJacEvals(mem, &v); stats[2] += v;
+            CVodeGetNumLinSolvSetups(mem, &v); stats[3] += v;
+            CVodeGetNumErrTestFails(mem, &v); stats[4] += v;
+            CVodeGetNumNonlinSolvConvFails(mem, &v); stats[5] += v;
+            stats[6] += 1;
+        }
+        if (status) goto done;
+    }
+done:
+    if (LS) SUNLinSolFree(LS);
+    if (A) SUNMatDestroy(A);
+    if (mem) CVodeFree(&mem);
+    if (atol) N_VDestroy(atol);
+    if (yv) N_VDestroy(yv);
+    if (ctx) SUNContext_Free(&ctx);
+    return status;
+#undef CHECK
+}
