@@ -105,7 +105,8 @@ def codegen_times(tmp: Path) -> tuple[float, float]:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cells", type=int, default=10000)
+    ap.add_argument("--cells", type=int, nargs="+", default=[1000, 10000],
+                    help="cell counts (10^3 fits in L2; 10^4, the issue's size, streams 112 arrays from memory)")
     ap.add_argument("--repeat", type=int, default=20)
     args = ap.parse_args()
     from myoforge.codegen import build, generate
@@ -124,26 +125,29 @@ def main():
         subprocess.run([cc, "-c", "-O3", "-march=native", "model.c", "-o", "model.o"], cwd=tmp, check=True)
         subprocess.run([cc, "-c", "-O2", "harness.c", "-o", "harness.o"], cwd=tmp, check=True)
         subprocess.run([cc, "k.o", "model.o", "harness.o", "-o", "bench", "-lmvec", "-lm"], cwd=tmp, check=True)
-        out = subprocess.run(["taskset", "-c", "0", "./bench", str(args.cells), str(args.repeat)], cwd=tmp,
-                             capture_output=True, text=True, check=True).stdout
-        r = {k: float(v) for k, v in re.findall(r"(\w+) (\S+)", out)}
+        results = {}
+        for cells in args.cells:
+            out = subprocess.run(["taskset", "-c", "0", "./bench", str(cells), str(args.repeat)], cwd=tmp,
+                                 capture_output=True, text=True, check=True).stdout
+            results[cells] = {k: float(v) for k, v in re.findall(r"(\w+) (\S+)", out)}
         cold, hit = codegen_times(tmp)
 
-    lib = r["libcellml_rhs"]
-    print(f"Shorten fast (56 states, {src.ir.jacobian.nnz} Jacobian nonzeros), {args.cells} cells, best of {args.repeat}, one core")
+    print(f"Shorten fast (56 states, {src.ir.jacobian.nnz} Jacobian nonzeros), best of {args.repeat}, one core")
     print(f"kernel flags: {' '.join(flags)}; libcellml C: -O3 -march=native")
     print(f"batch cell loops vectorised by gcc: {len(vectorised)} ({'; '.join(v.split(': ')[0] for v in vectorised)})")
+    for cells, r in results.items():
+        lib = r["libcellml_rhs"]
+        print()
+        print(f"{cells} cells")
+        print(f"{'measurement':44s} {'ns/cell':>10s} {'Mcell/s':>9s} {'vs libcellml':>13s}")
+        rows = [("RHS, libcellml generated C (baseline)", lib), ("RHS, myoforge scalar", r["rhs_scalar"]),
+                ("RHS, myoforge batch (SoA, simd)", r["rhs_batch"]), ("Jacobian, myoforge scalar", r["jac_scalar"]),
+                ("Jacobian, myoforge batch", r["jac_batch"])]
+        for name, ns in rows:
+            print(f"{name:44s} {ns:10.1f} {1e3 / ns:9.2f} {lib / ns:12.2f}x")
+        print(f"Jacobian cost / RHS cost: scalar {r['jac_scalar'] / r['rhs_scalar']:.2f}, batch "
+              f"{r['jac_batch'] / r['rhs_batch']:.2f} RHS evaluations (central differences: {2 * 56}, forward: {56 + 1})")
     print()
-    print(f"{'measurement':44s} {'ns/cell':>10s} {'Mcell/s':>9s} {'vs libcellml':>13s}")
-    rows = [("RHS, libcellml generated C (baseline)", lib), ("RHS, myoforge scalar", r["rhs_scalar"]),
-            ("RHS, myoforge batch (SoA, simd)", r["rhs_batch"]), ("Jacobian, myoforge scalar", r["jac_scalar"]),
-            ("Jacobian, myoforge batch", r["jac_batch"])]
-    for name, ns in rows:
-        print(f"{name:44s} {ns:10.1f} {1e3 / ns:9.2f} {lib / ns:12.2f}x")
-    print()
-    print(f"Jacobian cost / RHS cost (scalar): {r['jac_scalar'] / r['rhs_scalar']:.2f} RHS evaluations "
-          f"(central differences would cost {2 * 56} and forward {56 + 1})")
-    print(f"Jacobian cost / RHS cost (batch):  {r['jac_batch'] / r['rhs_batch']:.2f}")
     print(f"codegen + compile of Shorten, cold (empty cache, new process): {cold:.2f} s")
     print(f"cached (new process: import + hash): {hit:.3f} s")
 

@@ -36,9 +36,12 @@ def trace(kernel, dt, atol, restart_every_step):
         proto = Function(stim.value, breakpoints=grid)
     else:
         proto = stim
-    r = simulate(kernel, 5.0, t_eval=SAMPLE, inputs={"wal_environment/I_HH": proto}, error_control="absolute",
+    t_out = np.round(np.arange(0.0, 5.0 + 1e-9, dt), 10)  # output every time step, as CMISS does
+    r = simulate(kernel, 5.0, t_eval=t_out, inputs={"wal_environment/I_HH": proto}, error_control="absolute",
                  atol=atol, max_steps_per_segment=999 if restart_every_step else 500000, backend="lsoda")
-    return r["wal_environment/vS"]
+    keep = np.isin(t_out, SAMPLE)
+    assert keep.sum() == len(SAMPLE)
+    return r["wal_environment/vS"][keep]
 
 
 def table(kernel, restart_every_step):

@@ -123,3 +123,17 @@ def test_reference_trace(name, backend, shorten_module):
     err = np.max(np.abs(r.states - ref["states"]), axis=0) / span
     worst = int(np.argmax(err))
     assert err[worst] <= 1e-5, f"{kernel.state_names[worst]}: {err[worst]:.3g} of its range"
+
+
+def test_docs_table_4_1_error_is_set_by_atol_not_dt(kernel):
+    """docs/table_4_1.md: at atol 1e-4 the dt = 0.1 ms trace is within 0.01 mV RMS of the
+    dt = 0.0001 ms one (the thesis had 3.4 mV), whether LSODA restarts every step or not."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("table_4_1", Path(__file__).parent.parent / "docs" / "table_4_1.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    for restart in (True, False):
+        fine = mod.trace(kernel, 0.0001, 1e-4, restart_every_step=restart)
+        coarse = mod.trace(kernel, 0.1, 1e-4, restart_every_step=restart)
+        assert np.sqrt(np.mean((coarse - fine) ** 2)) < 0.01
