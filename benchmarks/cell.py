@@ -40,15 +40,16 @@ def error(states):
     return float(np.max(np.abs(states - REF["states"]) / scale))
 
 
-def run_myoforge(backend):
+def run_myoforge(backend, rtol=RTOL, **options):
     from myoforge.runtime import Kernel, simulate
 
     k = Kernel("shorten_fast")
-    simulate(k, 10.0, backend=backend)  # warm-up (imports, first calls)
+    extra = {"cvode_options": options} if options else {}
+    simulate(k, 10.0, backend=backend, **extra)  # warm-up (imports, first calls)
     best = None
-    for _ in range(3):
+    for _ in range(5):
         t0 = time.process_time()
-        r = simulate(k, t_end=500.0, t_eval=REF["t"], rtol=RTOL, atol=ATOL, backend=backend)
+        r = simulate(k, t_end=500.0, t_eval=REF["t"], rtol=rtol, atol=ATOL, backend=backend, **extra)
         cpu = time.process_time() - t0
         best = cpu if best is None else min(best, cpu)
     return best, error(r.states), r.stats
@@ -71,7 +72,7 @@ def run_libcellml_python():
     return cpu, error(np.array(rows))
 
 
-def run_myokit():
+def run_myokit(rtol=RTOL):
     try:
         import myokit
         import myokit.formats.cellml as cellml
@@ -85,11 +86,11 @@ def run_myokit():
     for k in range(9):
         proto.schedule(150.0, 50.0 * k, 0.5)
     sim = myokit.Simulation(model, proto)
-    sim.set_tolerance(ATOL, RTOL)
+    sim.set_tolerance(ATOL, rtol)
     names = [s.qname() for s in model.states()]
     order = [names.index(n.replace("/", ".")) for n in REF["state_names"]]
     best, err = None, None
-    for _ in range(3):
+    for _ in range(5):
         sim.reset()
         t0 = time.process_time()
         d = sim.run(500.0 + 1e-9, log=myokit.LOG_STATE, log_times=REF["t"])
@@ -125,6 +126,23 @@ def main():
         print(f"{name:55s} {c:8.3f} {e:10.2e} {base_cpu / c:21.1f}x")
     for name, st in all_stats.items():
         print(f"myoforge {name} statistics: {st}")
+    if mk is not None and cvode_available():
+        work_precision()
+
+
+FRESH_J = {"jac_eval_frequency": 1, "lsetup_frequency": 5}
+
+
+def work_precision():
+    """Error against CPU time over rtol, atol fixed: the comparison at equal error."""
+    print()
+    print(f"work-precision (atol {ATOL}; CPU s / max error), fresh J = cvode_options {FRESH_J}")
+    print(f"{'rtol':>8s} {'Myokit CVODES':>22s} {'myoforge CVODE':>22s} {'myoforge CVODE fresh J':>24s}")
+    for rtol in (1e-5, 1e-6, 3e-7, 1e-7):
+        mk = run_myokit(rtol)
+        a = run_myoforge("cvode", rtol)
+        b = run_myoforge("cvode", rtol, **FRESH_J)
+        print(f"{rtol:8.0e} {mk[0]:11.3f} / {mk[1]:8.2e} {a[0]:11.3f} / {a[1]:8.2e} {b[0]:11.3f} / {b[1]:8.2e}")
 
 
 if __name__ == "__main__":

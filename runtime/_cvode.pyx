@@ -26,6 +26,9 @@ cdef extern from "cvode_solver.h" nogil:
         const double *atol
         double max_step
         long max_steps
+        int max_order
+        long jac_eval_frequency
+        long lsetup_frequency
     int MF_N_STATS
     int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long *stats,
                        double *t_fail, char *message, int message_len)
@@ -35,7 +38,8 @@ STAT_NAMES = ("steps", "rhs_evaluations", "jacobian_evaluations", "lu_factorisat
 
 
 def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin_inputs, const double[::1] edges,
-          const double[::1] t_out, double rtol, const double[::1] atol, double max_step, long max_steps):
+          const double[::1] t_out, double rtol, const double[::1] atol, double max_step, long max_steps,
+          int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0):
     """Integrate; returns (states at t_out, last state, stats dict, None) or (..., (t_fail, message))."""
     caps = module.c_functions()
     cdef mf_problem pb
@@ -71,6 +75,9 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     pb.atol = &atol[0]
     pb.max_step = max_step
     pb.max_steps = max_steps
+    pb.max_order = max_order
+    pb.jac_eval_frequency = jac_eval_frequency
+    pb.lsetup_frequency = lsetup_frequency
     cdef int status
     with nogil:
         status = mf_cvode_solve(&pb, &y[0], &yo[0, 0] if t_out.shape[0] else NULL, stats, &t_fail, msg, 256)

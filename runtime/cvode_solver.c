@@ -79,6 +79,9 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     yv = N_VMake_Serial(n, y, ctx);
     atol = N_VNew_Serial(n, ctx);
     if (!yv || !atol) { snprintf(message, message_len, "cannot allocate vectors"); status = -1; goto done; }
+    /* fused vector operations: one pass instead of several for CVODE's
+       linear combinations (prediction, correction), fewer calls per step */
+    N_VEnableFusedOps_Serial(yv, SUNTRUE);
     for (int i = 0; i < n; ++i) NV_Ith_S(atol, i) = pb->atol[i];
     mem = CVodeCreate(CV_BDF, ctx);
     if (!mem) { snprintf(message, message_len, "CVodeCreate failed"); status = -1; goto done; }
@@ -92,6 +95,9 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     CHECK(CVodeSetJacFn(mem, jac_cb), "CVodeSetJacFn");
     CHECK(CVodeSetMaxNumSteps(mem, pb->max_steps), "CVodeSetMaxNumSteps");
     if (pb->max_step > 0) CHECK(CVodeSetMaxStep(mem, pb->max_step), "CVodeSetMaxStep");
+    if (pb->max_order > 0) CHECK(CVodeSetMaxOrd(mem, pb->max_order), "CVodeSetMaxOrd");
+    if (pb->jac_eval_frequency > 0) CHECK(CVodeSetJacEvalFrequency(mem, pb->jac_eval_frequency), "CVodeSetJacEvalFrequency");
+    if (pb->lsetup_frequency > 0) CHECK(CVodeSetLSetupFrequency(mem, pb->lsetup_frequency), "CVodeSetLSetupFrequency");
 
     int k_out = 0;
     while (k_out < pb->n_out && pb->t_out[k_out] <= pb->edges[0]) {

@@ -25,6 +25,9 @@ typedef struct {
     const double *atol;
     double max_step;
     long max_steps;
+    int max_order;          /* 0: CVODE's default (5) */
+    long jac_eval_frequency; /* steps between Jacobian evaluations, 0: CVODE's default (51) */
+    long lsetup_frequency;   /* steps between linear-solver set-ups, 0: CVODE's default (20) */
 } mf_problem;
 
 /* Returns 0 on success, 1 on an integration failure (message, t_fail set), -1 on a set-up error.

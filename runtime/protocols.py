@@ -22,6 +22,10 @@ class Protocol:
     def value(self, t: float) -> float:
         raise NotImplementedError
 
+    def values(self, t) -> np.ndarray:
+        """``value`` at each of the times ``t`` (an array)."""
+        return np.array([self.value(float(x)) for x in np.asarray(t, dtype=float)])
+
     def edges(self, t0: float, t1: float) -> list[float]:
         return []
 
@@ -34,6 +38,9 @@ class Constant(Protocol):
 
     def value(self, t):
         return self.amplitude
+
+    def values(self, t):
+        return np.full(np.shape(t), float(self.amplitude))
 
 
 @dataclass
@@ -57,6 +64,12 @@ class PulseTimes(Protocol):
         if k >= 0 and t < self.times[k] + self.width:
             return self.amplitude
         return self.baseline
+
+    def values(self, t):
+        t = np.asarray(t, dtype=float)
+        k = np.searchsorted(self.times, t, side="right") - 1
+        on = (k >= 0) & (t < self.times[np.maximum(k, 0)] + self.width) if len(self.times) else np.zeros(t.shape, bool)
+        return np.where(on, float(self.amplitude), float(self.baseline))
 
     def edges(self, t0, t1):
         e = np.concatenate([self.times, self.times + self.width])
@@ -113,6 +126,10 @@ class Builtin(Protocol):
         self.kernel.module.inputs_default(t, self.parameters, self._u)
         return float(self._u[self.index])
 
+    def values(self, t):
+        t = np.ascontiguousarray(t, dtype=float)
+        return self.kernel.module.inputs_default_trajectory(t, self.parameters)[:, self.index].copy()
+
     def edges(self, t0, t1):
         return [b for b in self.kernel.time_breakpoints if t0 < b < t1]
 
@@ -156,6 +173,11 @@ class OpenPulseTrain(Protocol):
             return 0.0
         phase = (t - self.start) % self.period
         return self.amplitude if phase < self.width else 0.0
+
+    def values(self, t):
+        t = np.asarray(t, dtype=float)
+        phase = np.mod(t - self.start, self.period)
+        return np.where((t >= self.start) & (phase < self.width), float(self.amplitude), 0.0)
 
     def edges(self, t0, t1):
         k0 = max(0, int(np.floor((t0 - self.start) / self.period)))

@@ -137,3 +137,37 @@ def test_docs_table_4_1_error_is_set_by_atol_not_dt(kernel):
         fine = mod.trace(kernel, 0.0001, 1e-4, restart_every_step=restart)
         coarse = mod.trace(kernel, 0.1, 1e-4, restart_every_step=restart)
         assert np.sqrt(np.mean((coarse - fine) ** 2)) < 0.01
+
+
+def test_protocol_values_match_value_at_every_time(kernel):
+    """The vectorised ``values`` used to record inputs equals ``value`` point by point, edges included."""
+    from myoforge.runtime.protocols import Builtin, Constant, Function, OpenPulseTrain
+
+    t = np.concatenate([np.linspace(-1.0, 460.0, 4001), 50.0 * np.arange(10), 50.0 * np.arange(10) + 0.5])
+    protos = [Constant(2.5), PulseTimes([3.0, 27.5, 61.0], 150.0, 0.5, baseline=-1.0),
+              PulseTrain(150.0, 0.5, 50.0, count=9), OpenPulseTrain(10.0, 1.0, 7.0, 2.0),
+              Builtin(kernel, 0), Function(np.sin)]
+    for pr in protos:
+        np.testing.assert_array_equal(pr.values(t), [pr.value(x) for x in t], err_msg=repr(pr))
+
+
+@needs_cvode
+def test_cvode_options(kernel):
+    ref = np.load(REFERENCE / "shorten_fast.npz")
+    t = ref["t"][ref["t"] <= 100.0]
+    base = simulate(kernel, t_end=100.0, t_eval=t, backend="cvode")
+    fresh = simulate(kernel, t_end=100.0, t_eval=t, backend="cvode",
+                     cvode_options={"jac_eval_frequency": 1, "lsetup_frequency": 5})
+    # a Jacobian at (nearly) every set-up: many more evaluations, fewer steps
+    assert fresh.stats["jacobian_evaluations"] > 3 * base.stats["jacobian_evaluations"]
+    assert fresh.stats["steps"] < base.stats["steps"]
+    scale = np.max(np.abs(ref["states"]), axis=0)
+    scale[scale == 0] = 1.0
+    err = np.max(np.abs(fresh.states - ref["states"][: len(t)]) / scale)
+    assert err < 1e-3
+    low = simulate(kernel, t_end=100.0, t_eval=t, backend="cvode", cvode_options={"max_order": 2})
+    assert low.stats["steps"] > base.stats["steps"]
+    with pytest.raises(ValueError, match="unknown cvode_options"):
+        simulate(kernel, 1.0, backend="cvode", cvode_options={"maxord": 2})
+    with pytest.raises(ValueError, match="backend='cvode' only"):
+        simulate(kernel, 1.0, backend="lsoda", cvode_options={"max_order": 2})

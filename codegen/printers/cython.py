@@ -147,6 +147,47 @@ def inputs_default(double t, const double[::1] p=_DEFAULT_P, out=None):
     return out
 
 
+def outputs_trajectory(const double[::1] t, const double[:, ::1] y, const double[::1] p=_DEFAULT_P, u=None, out=None):
+    """Outputs along a trajectory: row i of ``y`` (m, N_STATES) and ``u`` (m, N_INPUTS) at ``t[i]``."""
+    cdef Py_ssize_t m = t.shape[0], i
+    if y.shape[0] != m or y.shape[1] != N_STATES:
+        raise ValueError(f"y must have shape ({{m}}, {{N_STATES}}), got ({{y.shape[0]}}, {{y.shape[1]}})")
+    _check(p, N_PARAMETERS, "p")
+    if u is None:
+        u = _np.zeros((m, N_INPUTS))
+    cdef const double[:, ::1] uu = u
+    if uu.shape[0] != m or uu.shape[1] != N_INPUTS:
+        raise ValueError(f"u must have shape ({{m}}, {{N_INPUTS}})")
+    if out is None:
+        out = _np.empty((m, N_OUTPUTS))
+    cdef double[:, ::1] o = out
+    if o.shape[0] != m or o.shape[1] != N_OUTPUTS:
+        raise ValueError(f"out must have shape ({{m}}, {{N_OUTPUTS}})")
+    if m == 0 or N_OUTPUTS == 0:
+        return out
+    with nogil:
+        for i in range(m):
+            {p}_outputs(t[i], &y[i, 0], &p[0] if {n_params} else NULL, &uu[i, 0] if {n_inputs} else NULL, &o[i, 0])
+    return out
+
+
+def inputs_default_trajectory(const double[::1] t, const double[::1] p=_DEFAULT_P, out=None):
+    """The built-in input values at each of the times ``t``, shape (m, N_INPUTS)."""
+    cdef Py_ssize_t m = t.shape[0], i
+    _check(p, N_PARAMETERS, "p")
+    if out is None:
+        out = _np.empty((m, N_INPUTS))
+    cdef double[:, ::1] o = out
+    if o.shape[0] != m or o.shape[1] != N_INPUTS:
+        raise ValueError(f"out must have shape ({{m}}, {{N_INPUTS}})")
+    if m == 0 or N_INPUTS == 0:
+        return out
+    with nogil:
+        for i in range(m):
+            {p}_inputs_default(t[i], &p[0] if {n_params} else NULL, &o[i, 0])
+    return out
+
+
 def _batch_shapes(y, p, u):
     n = y.shape[1]
     if y.shape[0] != N_STATES:
