@@ -68,10 +68,69 @@ def _collect(logger, file: str) -> list[Issue]:
     return [_issue_from_libcellml(logger.issue(i), file) for i in range(logger.issueCount())]
 
 
-def parse_model(path: str | os.PathLike) -> tuple[libcellml.Model, list[Path], str, list[Issue]]:
-    """Parse (and flatten, if it imports) a CellML file."""
+def read_model_text(path, strict: bool = False) -> tuple[str, list[Issue]]:
+    """The file's text after the lenient repairs (none if ``strict``), with a
+    warning per repair (see :mod:`.repair`)."""
+    from .repair import repair
+
     path = Path(path)
     text = _read_text(path)
+    _xml_root(path, text)  # well-formed, no entities: checked before any edit
+    notes: list[Issue] = []
+    if not strict:
+        text, notes = repair(text, str(path))
+    return text, notes
+
+
+def _equivalence_set(var) -> list:
+    seen, todo = [var], [var]
+    while todo:
+        v = todo.pop()
+        for i in range(v.equivalentVariableCount()):
+            e = v.equivalentVariable(i)
+            if not any(e is s or (e.name() == s.name() and e.parent() is not None and s.parent() is not None
+                                  and e.parent().name() == s.parent().name()) for s in seen):
+                seen.append(e)
+                todo.append(e)
+    return seen
+
+
+def apply_values(model, values: dict, file: str, source: str) -> list[Issue]:
+    """Set initial values by ``component/variable`` (a parameter file), through libcellml.
+
+    The value goes on the named variable; any other initial value in its
+    connected set is removed (one value per set), and each change is
+    reported.  Unknown names raise one error listing them all.
+    """
+    notes, errors = [], []
+    for qname, value in values.items():
+        try:
+            var = find_variable(model, qname, file)
+        except CellMLError as exc:
+            errors.append(Issue("error", f"parameter file {source}: {exc.summary.split(': ', 1)[-1]}", file,
+                                *qname.rsplit("/", 1) if "/" in qname else ("", qname)))
+            continue
+        comp, name = qname.rsplit("/", 1)
+        for other in _equivalence_set(var):
+            if other is not var and other.initialValue() != "":
+                where = f"{other.parent().name()}/{other.name()}" if other.parent() is not None else other.name()
+                notes.append(Issue("warning", f"set (parameter-file): initial value {other.initialValue()} of the "
+                                   f"connected {where} removed, the value is taken from {source}", file, comp, name))
+                other.removeInitialValue()
+        old = var.initialValue()
+        var.setInitialValue(repr(float(value)))
+        what = f"initial value {old} replaced by {value!r}" if old != "" else f"initial value {value!r}"
+        notes.append(Issue("warning", f"set (parameter-file): {what} from {source}", file, comp, name))
+    if errors:
+        raise CellMLError(f"{file}: the parameter file {source} does not fit the model", errors)
+    return notes
+
+
+def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
+                values_source: str = "") -> tuple[libcellml.Model, list[Path], str, list[Issue]]:
+    """Parse (and flatten, if it imports) a CellML file, after the lenient repairs unless ``strict``."""
+    path = Path(path)
+    text, notes = read_model_text(path, strict)
     root = _xml_root(path, text)
     version = CELLML_NAMESPACES.get(_namespace(root.tag))
     if version is None or not root.tag.endswith("}model"):
@@ -95,7 +154,9 @@ def parse_model(path: str | os.PathLike) -> tuple[libcellml.Model, list[Path], s
         model = importer.flattenModel(model)
         if model is None:
             raise CellMLError(f"{path}: flattening the imported model failed", imp_issues)
-    return model, [path.resolve()] + imported, version, [i for i in issues if i.level == "warning"]
+    if values:
+        notes += apply_values(model, values, str(path), values_source)
+    return model, [path.resolve()] + imported, version, notes + [i for i in issues if i.level == "warning"]
 
 
 def find_variable(model: libcellml.Model, qname: str, file: str = "") -> libcellml.Variable:
@@ -127,9 +188,35 @@ def find_variable(model: libcellml.Model, qname: str, file: str = "") -> libcell
     return var
 
 
-def analyse_model(path: str | os.PathLike, externals: list[str] = ()) -> AnalysedModel:
-    """Parse, validate and analyse; ``externals`` become analyser external variables."""
-    model, files, version, warnings = parse_model(path)
+def _with_hint(model, issue: Issue) -> Issue:
+    """Add what to do to an under-constraint issue, where the variable tells us."""
+    if not issue.component or not issue.variable:
+        return issue
+    try:
+        var = find_variable(model, f"{issue.component}/{issue.variable}")
+    except CellMLError:
+        return issue
+    hint = ""
+    if var.equivalentVariableCount() == 0 and var.interfaceType() != "":
+        hint = ("it is an interface variable connected to nothing: is this file a fragment meant to be "
+                "imported by another model?")
+    elif "not initialised" in issue.message:
+        hint = "give it an initial value (parameter file)"
+    elif "unknown" in issue.message:
+        hint = ("libcellml cannot place it: it has no equation or value, or the equations around it do "
+                "not determine it")
+    if not hint:
+        return issue
+    return Issue(issue.level, f"{issue.message} ({hint})", issue.file, issue.component, issue.variable, issue.line)
+
+
+def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bool = False, values=None,
+                  values_source: str = "") -> AnalysedModel:
+    """Parse, validate and analyse; ``externals`` become analyser external variables.
+
+    ``strict`` turns the lenient repairs off; ``values`` (``{component/variable:
+    number}``, e.g. from a parameter file) sets initial values before analysis."""
+    model, files, version, warnings = parse_model(path, strict, values, values_source)
     path = Path(path)
     validator = libcellml.Validator()
     validator.validateModel(model)
@@ -149,11 +236,17 @@ def analyse_model(path: str | os.PathLike, externals: list[str] = ()) -> Analyse
     am = analyser.analyserModel()
     kind = libcellml.AnalyserModel.typeAsString(am.type())
     if a_errors:
-        raise CellMLError(f"{path}: analysis failed ({kind})", a_errors)
-    if am.type() not in (libcellml.AnalyserModel.Type.ODE, libcellml.AnalyserModel.Type.ALGEBRAIC):
+        summary = f"{path}: analysis failed ({kind})"
+        if am.type() == libcellml.AnalyserModel.Type.UNDERCONSTRAINED:
+            a_errors = [_with_hint(model, i) for i in a_errors]
+            summary += ("; supply the missing values without editing the file with a parameter file "
+                        "(--parameter-file values.toml, entries \"component/variable\" = value)")
+        raise CellMLError(summary, a_errors)
+    T = libcellml.AnalyserModel.Type
+    if am.type() not in (T.ODE, T.ALGEBRAIC, T.DAE, T.NLA):
         raise UnsupportedModelError(
             f"{path}: the analyser classifies this model as {kind.upper()}; "
-            "myoforge generates kernels for ODE and ALGEBRAIC models only"
+            "myoforge generates kernels for ODE, ALGEBRAIC, DAE and NLA models"
         )
     warnings += [i for i in a_issues if i.level == "warning"]
     return AnalysedModel(path, files, version, model, am, list(externals), warnings)

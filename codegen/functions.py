@@ -101,3 +101,55 @@ class Exp(sp.exp):
 
     def _eval_evalf(self, prec):
         return sp.exp(self.args[0])._eval_evalf(prec)
+
+
+class NlaSolveBase(sp.Function):
+    """The root ``z`` of a model's scalar nonlinear algebraic loop ``R(z, a_1, ..., a_n) = 0``.
+
+    One subclass per loop (:func:`nla_solver`) holds the residual in dummy
+    symbols; the call's arguments are the known quantities ``a_i`` the loop
+    depends on.  Its derivative is the implicit-function rule
+    ``dz/da_i = -(dR/da_i) / (dR/dz)`` at the root, so the chain-rule
+    Jacobian pass differentiates through the loop analytically.  The C printer
+    emits a damped Newton iteration on ``R`` with the analytic ``dR/dz``.
+    """
+
+    residual: sp.Expr = None  # in z and params
+    z: sp.Dummy = None
+    params: tuple = ()
+    guess: float = 0.0
+    index: int = 0
+    unknown: str = ""
+
+    def fdiff(self, argindex=1):
+        a = self.params[argindex - 1]
+        sub = {self.z: self, **dict(zip(self.params, self.args))}
+        return (-sp.diff(self.residual, a) / sp.diff(self.residual, self.z)).xreplace(sub)
+
+    def _eval_evalf(self, prec):
+        # all arguments numeric (a loop in constants only): solve numerically
+        sub = dict(zip(self.params, self.args))
+        if any(not v.is_number for v in sub.values()):
+            return None
+        r = self.residual.xreplace(sub)
+        return sp.Float(sp.nsolve(r, self.z, self.guess, prec=max(prec, 30)), prec)
+
+    def _eval_is_real(self):
+        return True
+
+
+def nla_solver(index: int, unknown, residual: sp.Expr, guess: float):
+    """``NlaSolveBase`` subclass and call for the loop ``residual(unknown, ...) = 0``.
+
+    Returns the call expression ``NlaSolve<index>(a_1, ..., a_n)`` whose
+    arguments are the residual's other free symbols, in name order.
+    """
+    knowns = sorted(residual.free_symbols - {unknown}, key=lambda s: s.name)
+    z = sp.Dummy("z")
+    params = tuple(sp.Dummy(f"a{k}") for k in range(len(knowns)))
+    r = residual.xreplace({unknown: z, **dict(zip(knowns, params))})
+    cls = type(f"NlaSolve{index}", (NlaSolveBase,), {
+        "residual": r, "z": z, "params": params, "guess": float(guess), "index": index,
+        "unknown": unknown.name, "nargs": len(knowns),
+    })
+    return cls(*knowns)

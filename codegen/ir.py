@@ -85,6 +85,7 @@ class ModelIR:
     breakpoints: tuple[float, ...] = ()
     cse: tuple[tuple[sp.Symbol, sp.Expr], ...] | None = None  # joint CSE replacements, if run
     passes_run: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()  # repairs and libcellml warnings, as text
 
     def replace(self, **changes) -> "ModelIR":
         return dataclasses.replace(self, **changes)

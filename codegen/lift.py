@@ -14,7 +14,7 @@ import libcellml
 import sympy as sp
 
 from .errors import CellMLError, Issue, UnsupportedModelError
-from .functions import Exp, IfElse
+from .functions import Exp, IfElse, nla_solver
 from .frontend import AnalysedModel, analyse_model, find_variable
 from .ir import ModelIR, Var, dependency_order, topological_sort
 
@@ -219,6 +219,49 @@ def _equation_target(eq, lifter: AstLifter, file: str):
     raise UnsupportedModelError(f"{file}: an equation is not in explicit form (variable = expression)")
 
 
+def _solve_nla_system(index: int, equations, lifter: "AstLifter", file: str) -> list:
+    """Explicit assignments for one algebraic loop (NLA system) found by libcellml's analyser.
+
+    Linear loops (any size) are solved exactly (sympy LU); a nonlinear loop in
+    one unknown becomes a :class:`~.functions.NlaSolveBase` call (Newton in the
+    kernel, derivative by the implicit-function rule).  Nonlinear loops in
+    several unknowns are not handled yet: the error names them.
+    """
+    unknowns, guesses, residuals = [], [], []
+    for eq in equations:
+        for j in range(eq.algebraicVariableCount()):
+            v = eq.algebraicVariable(j).variable()
+            sym = lifter.variable_symbol(v)
+            if sym not in unknowns:
+                unknowns.append(sym)
+                try:
+                    guesses.append(float(v.initialValue()))
+                except ValueError:
+                    guesses.append(0.0)
+        ast = eq.ast()
+        residuals.append(lifter.lift(ast.leftChild()) - lifter.lift(ast.rightChild()))
+    names = ", ".join(s.name for s in unknowns)
+    if len(unknowns) != len(residuals):
+        raise UnsupportedModelError(
+            f"{file}: algebraic loop {index} has {len(residuals)} equations in {len(unknowns)} unknowns ({names})")
+    try:
+        A, b = sp.linear_eq_to_matrix(residuals, unknowns)
+        linear = not any(A.has(u) or b.has(u) for u in unknowns)
+    except (sp.polys.polyerrors.PolynomialError, ValueError):
+        linear = False
+    if linear:
+        if len(unknowns) == 1:
+            solution = [b[0] / A[0, 0]]
+        else:
+            solution = list(A.LUsolve(b))
+        return list(zip(unknowns, solution))
+    if len(unknowns) == 1:
+        return [(unknowns[0], nla_solver(index, unknowns[0], residuals[0], guesses[0]))]
+    raise UnsupportedModelError(
+        f"{file}: nonlinear algebraic loop in {len(unknowns)} unknowns ({names}); myoforge solves linear "
+        "loops of any size and nonlinear loops in one unknown")
+
+
 def _lift_equations(analysed: AnalysedModel):
     """Return (voi, states, constants, assignments, rates, var metadata)."""
     am = analysed.analyser_model
@@ -239,18 +282,23 @@ def _lift_equations(analysed: AnalysedModel):
 
     rates: dict = {}
     assignments = []
+    nla: dict = {}
     for i in range(am.analyserEquationCount()):
         eq = am.analyserEquation(i)
         et = eq.type()
         if et == EQ.EXTERNAL:
             continue
         if et == EQ.NLA:
-            raise UnsupportedModelError(f"{file}: the model has an algebraic loop (NLA system); not supported here")
+            nla.setdefault(eq.nlaSystemIndex(), []).append(eq)
+            continue
         kind, target, expr = _equation_target(eq, lifter, file)
         if kind == "rate":
             rates[target] = expr
         else:
             assignments.append((target, expr))
+
+    for index in sorted(nla):
+        assignments += _solve_nla_system(index, nla[index], lifter, file)
 
     states = []
     for i in range(am.stateCount()):
@@ -319,6 +367,9 @@ def lift_model(
     parameters=(),
     outputs=(),
     name: str | None = None,
+    strict: bool = False,
+    values=None,
+    values_source: str = "",
 ) -> ModelIR:
     """Analyse ``path`` and build the IR with the given roles.
 
@@ -330,15 +381,17 @@ def lift_model(
 
     The model is analysed as it is; only if that fails (say an input has no
     equation, which leaves the model under-constrained) is it analysed again
-    with the inputs declared as libcellml external variables.
+    with the inputs declared as libcellml external variables.  ``strict`` and
+    ``values`` are passed to :func:`.frontend.analyse_model`.
     """
+    opts = {"strict": strict, "values": values, "values_source": values_source}
     try:
-        analysed = analyse_model(path, [])
+        analysed = analyse_model(path, [], **opts)
         externalised = False
     except CellMLError:
         if not inputs:
             raise
-        analysed = analyse_model(path, list(inputs))
+        analysed = analyse_model(path, list(inputs), **opts)
         externalised = True
     file = str(analysed.path)
     voi, states, constants, assignments, rates, meta = _lift_equations(analysed)
@@ -375,6 +428,9 @@ def lift_model(
 
     output_vars = []
     defined = {s for s, _ in assignments}
+    if not states and not outputs:
+        # an algebraic model: its algebraic variables are its only results
+        outputs = [meta[s].qname for s, _ in assignments]
     for q in outputs:
         sym = _canonical(analysed, q)
         var = meta.get(sym)
@@ -401,6 +457,7 @@ def lift_model(
         variables=meta,
         input_defaults=tuple(defaults),
         passes_run=("lift",),
+        warnings=tuple(str(w) for w in analysed.warnings),
     )
 
 

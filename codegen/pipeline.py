@@ -70,16 +70,61 @@ def _as_list(x):
     return list(x)
 
 
+def load_parameter_file(parameter_file) -> dict:
+    """Values by ``component/variable`` from a TOML parameter file.
+
+    Either top-level entries or a ``[values]`` table::
+
+        [values]
+        "membrane/V" = -60.0     # initial value of a state that has none
+
+    Raises :class:`CellMLError` naming the file and the bad entry.
+    """
+    if parameter_file is None:
+        return {}
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    path = Path(parameter_file)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise CellMLError(f"cannot read the parameter file {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CellMLError(f"{path}: not valid TOML: {exc}") from None
+    table = data.get("values", data) if isinstance(data.get("values"), dict) else data
+    out = {}
+    for key, value in table.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CellMLError(f"{path}: '{key}' must be a number, got {value!r}")
+        out[str(key)] = float(value)
+    return out
+
+
+def repairs_of(path, strict: bool = False, parameter_file=None) -> list:
+    """The lenient repairs that would be applied to ``path``, as Issues."""
+    from .frontend import read_model_text
+
+    load_parameter_file(parameter_file)  # its own errors first
+    return read_model_text(path, strict)[1]
+
+
 def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None = None,
-             passes=DEFAULT_PASSES) -> GeneratedSources:
-    """Run stages 1-4 on ``path`` and return the printed sources."""
+             passes=DEFAULT_PASSES, strict: bool = False, parameter_file=None) -> GeneratedSources:
+    """Run stages 1-4 on ``path`` and return the printed sources.
+
+    ``strict`` turns the lenient repairs off (:mod:`.repair`); ``parameter_file``
+    (TOML) supplies values for variables the model leaves without one."""
     from .lift import lift_model
     from .passes import run_passes
     from .printers import KernelSource, wrapper_source
 
     timings: dict = {}
     t0 = time.perf_counter()
-    ir = lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs))
+    values = load_parameter_file(parameter_file)
+    ir = lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs), strict=strict,
+                    values=values, values_source=str(parameter_file or ""))
     timings["parse+analyse+lift"] = time.perf_counter() - t0
     ir = run_passes(ir, tuple(passes), timings)
     mod = module_name or module_name_for(Path(path).stem)
@@ -103,9 +148,10 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     return src
 
 
-def options_of(inputs, parameters, outputs, passes) -> dict:
+def options_of(inputs, parameters, outputs, passes, strict=False, parameter_file=None) -> dict:
     return {"inputs": _as_list(inputs), "parameters": _as_list(parameters),
-            "outputs": _as_list(outputs), "passes": list(passes)}
+            "outputs": _as_list(outputs), "passes": list(passes), "strict": bool(strict),
+            "values": sorted(load_parameter_file(parameter_file).items())}
 
 
 def model_files(path) -> list[Path]:
@@ -115,7 +161,8 @@ def model_files(path) -> list[Path]:
     return [Path(path).resolve()] + scan_imports(Path(path))
 
 
-def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PASSES):
+def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PASSES, strict: bool = False,
+                  parameter_file=None):
     """Generate, compile (through the cache) and import the kernels of a CellML model.
 
     Returns the imported extension module (see :mod:`.printers.cython` for its
@@ -125,22 +172,22 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
     if not path.exists():
         raise CellMLError(f"CellML file not found: {path}")
     files = model_files(path)
-    key = build.cache_key(files, options_of(inputs, parameters, outputs, passes))
+    key = build.cache_key(files, options_of(inputs, parameters, outputs, passes, strict, parameter_file))
     module_name = f"{module_name_for(path.stem)}_{key[:12]}"
 
     def write_sources(folder):
-        src = generate(path, inputs, parameters, outputs, module_name, passes)
+        src = generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file)
         return src.write(folder)
 
     return build.build_cached(key, module_name, write_sources)
 
 
-def describe(path) -> dict:
+def describe(path, strict: bool = False, parameter_file=None) -> dict:
     """What ``myoforge info`` prints: type, states, constants, candidate inputs, issues."""
     from .frontend import analyse_model
     from .lift import _lift_equations
 
-    analysed = analyse_model(path, [])
+    analysed = analyse_model(path, [], strict, load_parameter_file(parameter_file), str(parameter_file or ""))
     voi, states, constants, assignments, _, meta = _lift_equations(analysed)
     t = voi.symbol
     state_syms = {s.symbol for s in states}

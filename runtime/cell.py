@@ -156,6 +156,8 @@ def simulate(
     edges = _segments(t0, t_end, proto_list)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if kernel.n_states == 0:
+        backend = "none"  # an algebraic model: nothing to integrate, outputs below
     if backend == "auto":
         uniform_rtol = bool(np.all(rtol_v == rtol_v[0]))
         backend = "cvode" if cvode_available() and _cvode_inputs(proto_list) and uniform_rtol else "lsoda"
@@ -171,7 +173,11 @@ def simulate(
         if int(value) != value or value < 0:
             raise ValueError(f"cvode_options[{key!r}] must be a non-negative integer, got {value!r}")
     show = progress and sys.stderr.isatty()
-    if backend == "cvode":
+    if backend == "none":
+        states_out = np.empty((len(t_eval), 0))
+        stats = {"steps": 0, "rhs_evaluations": 0, "jacobian_evaluations": 0, "lu_factorisations": 0,
+                 "segments": 0, "method_switches": 0}
+    elif backend == "cvode":
         states_out, stats = _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
                                              max_steps_per_segment, show, options)
     else:
@@ -243,7 +249,14 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         sol, info = odeint(f, y, times, Dfun=jf, tfirst=True, rtol=rtol_v, atol=atol_v, hmax=max_step,
                            mxstep=max_steps, full_output=True, printmessg=False)
         ok = info["message"].startswith("Integration successful")
-        if not ok or not np.all(np.isfinite(sol[-1])):
+        finite = np.all(np.isfinite(sol), axis=1)
+        if ok and not finite.all():
+            # ODEPACK does not check for NaN: report the last output where the solution was finite
+            k_bad = int(np.argmin(finite))
+            last_seen = [float(times[k_bad - 1]), sol[k_bad - 1]]
+            _raise_failure(kernel, f"the solution became non-finite (NaN or inf) between t = "
+                           f"{times[k_bad - 1]:.6g} and {times[k_bad]:.6g}", float(times[k_bad - 1]), last_seen, p, u)
+        if not ok:
             t_fail = float(info["tcur"][-1]) if len(info.get("tcur", [])) else a
             _raise_failure(kernel, f"LSODA failed: {info['message']}", t_fail, last_seen, p, u)
         stats["steps"] += int(info["nst"][-1])

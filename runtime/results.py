@@ -64,9 +64,13 @@ class CellResult:
     def summary(self, voltage: str | None = None, extra: str | None = None) -> str:
         """One line: peak of ``voltage`` (default: the first state named like a potential) and its time."""
         k = self.kernel
-        v = voltage or next((n for n in k.state_names if n.endswith("/vS") or n.endswith("/V")), k.state_names[0])
-        i = int(np.argmax(self[v]))
-        line = f"peak {v} = {self[v][i]:.4g} {self.units(v)} at t = {self.t[i]:.4g} {self.units(k.voi_name)}"
+        names = k.state_names or k.output_names
+        v = voltage or next((n for n in names if n.endswith("/vS") or n.endswith("/V")), names[0] if names else None)
+        if v is None:
+            line = f"{len(self.t)} output times, no states or outputs"
+        else:
+            i = int(np.argmax(self[v]))
+            line = f"peak {v} = {self[v][i]:.4g} {self.units(v)} at t = {self.t[i]:.4g} {self.units(k.voi_name)}"
         if extra and extra in self.names():
             line += f"; max {extra} = {np.max(self[extra]):.4g} {self.units(extra)}"
         s = self.stats

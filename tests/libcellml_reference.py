@@ -6,10 +6,34 @@ profile) and executed as Python.
 """
 from __future__ import annotations
 
+import math
+import sys
+import types
 from pathlib import Path
 
 import libcellml
 import numpy as np
+
+
+def _nla_solve(objective, u, n, data):
+    """libcellml's generated code imports ``nla_solve`` from a module ``nlasolver`` the user supplies:
+    here MINPACK's hybrid method (scipy.optimize.root) to 1e-14, from the generated guess (0 if NaN)."""
+    from scipy.optimize import root
+
+    x0 = [0.0 if math.isnan(v) else v for v in u]
+
+    def residual(x):
+        f = [0.0] * n
+        objective(list(x), f, data)
+        return f
+
+    sol = root(residual, x0, method="hybr", tol=1e-14)
+    return list(sol.x)
+
+
+_nlasolver = types.ModuleType("nlasolver")
+_nlasolver.nla_solve = _nla_solve
+sys.modules.setdefault("nlasolver", _nlasolver)
 
 
 class LibcellmlModel:

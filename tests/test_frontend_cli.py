@@ -127,9 +127,11 @@ def test_entity_declarations_are_refused(tmp_path, doctype):
         lift_model(f)
 
 
-def test_libcellml_segfault_file_gives_our_error():
-    """Model.hasUnresolvedImports() segfaults on this file; we never call it."""
+def test_libcellml_segfault_file_gives_our_error_when_strict():
+    """Model.hasUnresolvedImports() segfaults on this file; we never call it.  As it stands it
+    uses CellML 1.0's celsius, which libcellml rejects (our error); repaired, it compiles."""
     path = devset_model("overgaard-2007")
     with pytest.raises(CellMLError) as info:
-        lift_model(path)
-    assert path.name in str(info.value)
+        lift_model(path, strict=True)
+    assert path.name in str(info.value) and "celsius" in str(info.value)
+    assert lift_model(path).states

@@ -5,11 +5,34 @@ optimisations rather than hand-written ones.
 from __future__ import annotations
 
 import sympy as sp
-from sympy.codegen.rewriting import create_expand_pow_optimization, expm1_opt, log1p_opt, optimize
+from sympy.codegen.cfunctions import expm1, log1p
+from sympy.codegen.rewriting import FuncMinusOneOptim, ReplaceOptim, create_expand_pow_optimization, optimize
 
-from ..functions import IfElse
+from ..functions import Exp, IfElse
 
-OPTIMIZATIONS = [expm1_opt, log1p_opt, create_expand_pow_optimization(4)]
+
+class _MinusOneNoFactor(FuncMinusOneOptim):
+    """sympy's ``f(x) - 1 -> fm1(x)`` rewrite without its second try on ``expr.factor()``.
+
+    sympy's ``expm1_opt`` also rewrites the factored expression and keeps the
+    cheaper; factoring treats ``exp(1132 - 4*t)`` as a polynomial of huge
+    degree in ``exp(t)`` and did not finish in minutes (Cloutier 2009).  The
+    IR's terms are as the model wrote them, so the direct rewrite is the one
+    that matters.
+    """
+
+    def __call__(self, expr):
+        return ReplaceOptim.__call__(self, expr)
+
+
+_u = sp.Wild("u")
+OPTIMIZATIONS = [
+    _MinusOneNoFactor(Exp, expm1),
+    _MinusOneNoFactor(sp.exp, expm1),
+    # log(1 + x) -> log1p(x), as sympy's log1p_opt but without its factor() of every log argument
+    ReplaceOptim(lambda e: isinstance(e, sp.log), lambda e: e.replace(sp.log(_u + 1), log1p(_u))),
+    create_expand_pow_optimization(4),
+]
 
 
 def _opt(e):

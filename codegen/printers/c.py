@@ -23,6 +23,7 @@ import re
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
+from ..functions import NlaSolveBase
 from ..ir import dependency_order
 
 PREAMBLE = r"""
@@ -80,9 +81,10 @@ def comment_safe(text: str) -> str:
 class CKernelPrinter(C99CodePrinter):
     """C99 printer with symbol mapping and the IR's own functions."""
 
-    def __init__(self, symbol_map: dict, settings=None):
+    def __init__(self, symbol_map: dict, settings=None, nla_prefix: str = "mf"):
         super().__init__(settings or {"strict": True})
         self.symbol_map = symbol_map
+        self.nla_prefix = nla_prefix
 
     def _print_Symbol(self, expr):
         try:
@@ -90,12 +92,19 @@ class CKernelPrinter(C99CodePrinter):
         except KeyError:
             raise ValueError(f"symbol {expr.name!r} has no C binding") from None
 
+    def _print_Dummy(self, expr):
+        return self._print_Symbol(expr)
+
     def _print_IfElse(self, expr):
         c, a, b = expr.args
         return f"(({self._print(c)}) ? ({self._print(a)}) : ({self._print(b)}))"
 
     def _print_Exp(self, expr):
         return f"exp({self._print(expr.args[0])})"
+
+    def _print_NlaSolveBase(self, expr):
+        args = ", ".join(self._print(a) for a in expr.args)
+        return f"{self.nla_prefix}_nla{expr.index}({args})"
 
     def _print_ZOverExpm1(self, expr):
         return f"mf_zexpm1({self._print(expr.args[0])})"
@@ -177,7 +186,7 @@ class KernelSource:
 
     def _body(self, results, batch: bool, indent: str):
         """Lines computing ``results`` = [(lhs C text template, expr)]."""
-        printer = CKernelPrinter(self._map(batch))
+        printer = CKernelPrinter(self._map(batch), nla_prefix=self.prefix)
         defs = dependency_order(self._definitions(), [e for _, e in results])
         lines = []
         for s, e in defs:
@@ -229,6 +238,7 @@ class KernelSource:
         out.append(f"const int {self.prefix}_jac_indptr[{ir.n_states + 1}] = {{{', '.join(map(str, indptr))}}};")
         out.append(f"const int {self.prefix}_jac_indices[{max(nnz, 1)}] = {{{', '.join(map(str, indices))}}};")
         out.append("")
+        out += self._emit_nla()
 
         rhs = [(f"dydt[{i}]", e) for i, e in enumerate(ir.rates)]
         rhs_b = [(f"dydt[{i}*n + c]", e) for i, e in enumerate(ir.rates)]
@@ -256,9 +266,75 @@ class KernelSource:
         lines += ["}", ""]
         return lines
 
+    def _nla_loops(self) -> list:
+        """The NlaSolveBase classes the kernels call, by loop index."""
+        found = {}
+        for _, e in self._definitions():
+            for call in e.atoms(NlaSolveBase):
+                found[call.index] = type(call)
+        for e in self.ir.rates:
+            for call in e.atoms(NlaSolveBase):
+                found[call.index] = type(call)
+        return [found[k] for k in sorted(found)]
+
+    def _emit_nla(self) -> list[str]:
+        """Per algebraic loop: residual, its derivative and a damped Newton iteration.
+
+        The last root (per thread) is the next start, so a solve along a
+        trajectory takes one or two iterations; from the model's guess if that
+        fails.  Converged when the step is below 1e-13 relative; NaN if
+        Newton fails from both starts (the integrator then reports the time
+        and state)."""
+        lines = []
+        for cls in self._nla_loops():
+            k, pre = cls.index, f"{self.prefix}_nla{cls.index}"
+            names = {cls.z: "z", **{a: f"a{i}" for i, a in enumerate(cls.params)}}
+            printer = CKernelPrinter(names, nla_prefix=self.prefix)
+            params = "".join(f", double a{i}" for i in range(len(cls.params)))
+            call = "".join(f", a{i}" for i in range(len(cls.params)))
+            lines += [
+                f"/* algebraic loop {k}: the root of R(z) = 0 for {comment_safe(cls.unknown)} */",
+                f"static double {pre}_r(double z{params})",
+                "{", f"    return {printer.doprint(cls.residual)};", "}",
+                f"static double {pre}_dr(double z{params})",
+                "{", f"    return {printer.doprint(sp.diff(cls.residual, cls.z))};", "}",
+                f"static double {pre}_newton(double z{params})",
+                "{",
+                f"    double r = {pre}_r(z{call});",
+                "    for (int it = 0; it < 100 && isfinite(r); ++it) {",
+                "        if (r == 0.0) return z;",
+                f"        const double dr = {pre}_dr(z{call});",
+                "        if (!isfinite(dr) || dr == 0.0) break;",
+                "        const double step = r / dr;",
+                "        double lam = 1.0, zn = z - step, rn = NAN;",
+                "        for (int h = 0; h < 40; ++h) {",
+                "            zn = z - lam * step;",
+                f"            rn = {pre}_r(zn{call});",
+                "            if (isfinite(rn) && fabs(rn) <= fabs(r)) break;",
+                "            lam *= 0.5;",
+                "        }",
+                "        if (!isfinite(rn)) break;",
+                "        z = zn;",
+                "        r = rn;",
+                "        if (fabs(lam * step) <= 1e-13 * fabs(z) + 1e-300) return z;",
+                "    }",
+                "    return NAN;",
+                "}",
+                f"static double {pre}({params[2:] or 'void'})",
+                "{",
+                f"    static _Thread_local double last = {cls.guess!r};",
+                f"    double z = {pre}_newton(last{call});",
+                f"    if (!isfinite(z)) z = {pre}_newton({cls.guess!r}{call});",
+                "    if (isfinite(z)) last = z;",
+                "    return z;",
+                "}",
+                "",
+            ]
+        return lines
+
     def _emit_defaults(self, signature):
         ir = self.ir
-        printer = CKernelPrinter(self._map(False))
+        printer = CKernelPrinter(self._map(False), nla_prefix=self.prefix)
         lines = [signature, "{", "    (void)t; (void)p; (void)u;"]
         for k, (v, e) in enumerate(zip(ir.inputs, ir.input_defaults)):
             value = e if e is not None else sp.Float(v.value or 0.0)

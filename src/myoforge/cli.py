@@ -4,6 +4,11 @@
     myoforge generate MODEL.cellml [--input C/V]... [--parameter C/V]... [--output C/V]... -o DIR
     myoforge compile MODEL.cellml [same options]
     myoforge simulate-cell MODEL --duration MS [--protocol P] [--rtol R --atol A] [--plot out.png] [--save out.npz]
+    myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
+
+Every command that reads a CellML file takes ``--strict`` (no lenient
+repairs) and ``--parameter-file values.toml`` (values for variables the model
+leaves without one).
 
 Bad input ends with a one-line error (plus the model's issue list, where
 there is one) and exit status 2, never a traceback.
@@ -15,7 +20,15 @@ import sys
 from pathlib import Path
 
 
+def _source(parser):
+    parser.add_argument("--strict", action="store_true",
+                        help="no lenient repairs: the file must be valid CellML as it stands")
+    parser.add_argument("--parameter-file", default=None, metavar="TOML",
+                        help='values by "component/variable" for variables without one, e.g. initial values')
+
+
 def _roles(parser):
+    _source(parser)
     parser.add_argument("--input", action="append", default=[], metavar="C/V",
                         help="variable supplied at run time (e.g. wal_environment/I_HH); repeatable")
     parser.add_argument("--parameter", action="append", default=[], metavar="C/V",
@@ -27,7 +40,7 @@ def _roles(parser):
 def _cmd_info(args):
     from myoforge.codegen.pipeline import describe
 
-    d = describe(args.model)
+    d = describe(args.model, args.strict, args.parameter_file)
     print(f"model {d['name']} ({d['file']}), CellML {d['cellml_version']}, analyser type {d['type']}")
     print(f"variable of integration: {d['voi']}")
     print(f"{len(d['states'])} states:")
@@ -46,7 +59,8 @@ def _cmd_info(args):
 def _cmd_generate(args):
     from myoforge.codegen import generate
 
-    src = generate(args.model, args.input, args.parameter, args.output)
+    src = generate(args.model, args.input, args.parameter, args.output, strict=args.strict,
+                   parameter_file=args.parameter_file)
     names = src.write(args.o)
     for n in (names[0], names[0].replace(".c", ".h"), names[1]):
         print(Path(args.o) / n)
@@ -56,25 +70,26 @@ def _cmd_generate(args):
 def _cmd_compile(args):
     from myoforge.codegen import compile_model
 
-    mod = compile_model(args.model, args.input, args.parameter, args.output)
+    mod = compile_model(args.model, args.input, args.parameter, args.output, strict=args.strict,
+                        parameter_file=args.parameter_file)
     print(mod.__file__)
     return 0
 
 
-def _load_kernel(model: str, roles):
+def _load_kernel(model: str, roles, strict=False, parameter_file=None):
     from myoforge.runtime import Kernel, bundled_names
 
     if model in bundled_names() or not (model.endswith(".cellml") or Path(model).exists()):
         return Kernel(model)
     from myoforge.codegen import compile_model
 
-    return Kernel(compile_model(model, *roles))
+    return Kernel(compile_model(model, *roles, strict=strict, parameter_file=parameter_file))
 
 
 def _cmd_simulate_cell(args):
     from myoforge.runtime import parse_protocol, simulate
 
-    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output))
+    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file)
     inputs = {}
     if args.protocol and args.protocol != "builtin":
         if not kernel.input_names:
@@ -100,12 +115,28 @@ def _cmd_simulate_cell(args):
     return 0
 
 
+def _cmd_check(args):
+    from myoforge.check import run_check, summary
+
+    def progress(row):
+        print(f"{row['outcome']:18s} {row['file']}", file=sys.stderr, flush=True)
+
+    rows = run_check(args.paths, jobs=args.jobs, timeout=args.timeout, duration=args.duration,
+                     strict=args.strict, parameter_file=args.parameter_file, report=args.report,
+                     progress=None if args.quiet else progress)
+    print(summary(rows))
+    if args.report:
+        print(f"report: {args.report}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="myoforge", description="CellML models to compiled kernels and simulations")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("info", help="describe a CellML model")
     s.add_argument("model")
+    _source(s)
     s.set_defaults(func=_cmd_info)
 
     s = sub.add_parser("generate", help="write the generated .c/.h/.pyx")
@@ -135,6 +166,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--save", default=None, metavar="NPZ|CSV")
     _roles(s)
     s.set_defaults(func=_cmd_simulate_cell)
+
+    s = sub.add_parser("check", help="run the whole pipeline on every CellML file under the folders")
+    s.add_argument("paths", nargs="+", metavar="DIR")
+    s.add_argument("--jobs", type=int, default=None, help="parallel processes (default: CPU count)")
+    s.add_argument("--timeout", type=float, default=300.0, help="seconds per model (default 300)")
+    s.add_argument("--duration", type=float, default=1.0,
+                   help="length of the short simulation, in each model's time units (default 1)")
+    s.add_argument("--report", default=None, metavar="JSONL", help="write one JSON object per model")
+    s.add_argument("--quiet", action="store_true", help="no line per model")
+    _source(s)
+    s.set_defaults(func=_cmd_check)
     return p
 
 

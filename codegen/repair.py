@@ -1,0 +1,230 @@
+"""Lenient repair: fix common, unambiguous defects of real CellML files before libcellml.
+
+Every repair is a small edit of the file's text (the rest of the file stays
+byte for byte as it was) and is reported as a warning naming the file and
+line.  None changes the model's mathematics:
+
+``e-notation``
+    ``<cn>5.8e-5</cn>`` is not a MathML ``real``; rewritten as the equal
+    ``<cn type="e-notation">5.8<sep/>-5</cn>``.
+``math-metadata``
+    a ``cmeta:id`` on or inside ``<math>``: libcellml parses each ``<math>``
+    on its own and rejects the prefix, and the MathML DTD has no place for
+    it; the attribute (an RDF anchor, not mathematics) is dropped.
+``invalid-id``
+    an ``id`` that is not an XML name (``id="1"``) becomes ``id_1``.
+``duplicate-id``
+    a repeated ``cmeta:id``/``id`` gets a ``_2``, ``_3``... suffix (ids are
+    metadata only).
+``time-initial-value``
+    an ``initial_value`` on the variable of integration (meaningless, and
+    rejected by libcellml) is dropped.
+``partialdiff``
+    ``partialdiff`` with a single ``bvar`` is the ordinary derivative ``diff``.
+``units``
+    well-known non-SI unit names the file uses but does not define (minute,
+    hour, day; celsius, standard in CellML 1.0 only) get a definition.
+
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from .errors import Issue
+
+CMETA_NS = "http://www.cellml.org/metadata/1.0#"
+
+# Units libcellml knows (CellML 2.0 standard units, with both spellings).
+STANDARD_UNITS = {
+    "ampere", "becquerel", "candela", "coulomb", "dimensionless", "farad", "gram", "gray", "henry",
+    "hertz", "joule", "katal", "kelvin", "kilogram", "liter", "litre", "lumen", "lux", "meter", "metre",
+    "mole", "newton", "ohm", "pascal", "radian", "second", "siemens", "sievert", "steradian", "tesla",
+    "volt", "watt", "weber",
+}
+# name -> (definition body, note for the warning)
+KNOWN_UNITS = {
+    "minute": ('<unit units="second" multiplier="60"/>', "60 second"),
+    "hour": ('<unit units="second" multiplier="3600"/>', "3600 second"),
+    "day": ('<unit units="second" multiplier="86400"/>', "86400 second"),
+    "celsius": ('<unit units="kelvin"/>',
+                "kelvin; CellML 1.0's celsius, exact for temperatures and differences used as they are, "
+                "but no 273.15 offset is applied where a celsius variable is connected to a kelvin one"),
+}
+
+_NAME_START = r"A-Za-z_\u00C0-\u02FF\u0370-\u1FFF"
+_XML_NAME = re.compile(rf"^[{_NAME_START}][{_NAME_START}0-9.\-\u00B7]*$")
+
+
+@dataclass
+class _Edit:
+    start: int
+    end: int
+    text: str
+
+
+def _mask_comments(text: str) -> str:
+    """The text with comments and CDATA blanked (same length, newlines kept), for searching."""
+    def blank(m):
+        return re.sub(r"[^\n]", " ", m.group(0))
+    text = re.sub(r"<!--.*?-->", blank, text, flags=re.S)
+    return re.sub(r"<!\[CDATA\[.*?\]\]>", blank, text, flags=re.S)
+
+
+class _Repairer:
+    def __init__(self, text: str, file: str):
+        self.text = text
+        self.masked = _mask_comments(text)
+        self.file = file
+        self.edits: list[_Edit] = []
+        self.issues: list[Issue] = []
+
+    def line(self, pos: int) -> int:
+        return self.text.count("\n", 0, pos) + 1
+
+    def edit(self, start, end, new, pos, kind, message, component="", variable="", verb="repaired"):
+        self.edits.append(_Edit(start, end, new))
+        self.issues.append(Issue("warning", f"{verb} ({kind}): {message}", self.file, component, variable,
+                                 self.line(pos)))
+
+    def result(self) -> str:
+        out, last = [], 0
+        for e in sorted(self.edits, key=lambda e: e.start):
+            if e.start < last:
+                continue  # overlapping edits cannot happen by construction; keep the first
+            out.append(self.text[last:e.start])
+            out.append(e.text)
+            last = e.end
+        out.append(self.text[last:])
+        return "".join(out)
+
+    # -- the repairs ------------------------------------------------------
+    def e_notation(self):
+        for m in re.finditer(r"<cn\b([^>]*)>\s*([-+]?(?:\d+\.?\d*|\.\d+))[eE]([-+]?\d+)\s*</cn>", self.masked):
+            attrs = m.group(1)
+            if re.search(r"\btype\s*=", attrs):
+                continue
+            new = f'<cn{attrs} type="e-notation">{m.group(2)}<sep/>{m.group(3)}</cn>'
+            self.edit(m.start(), m.end(), new, m.start(), "e-notation",
+                      f"number {m.group(2)}e{m.group(3)} written as MathML e-notation")
+
+    def math_metadata(self):
+        """Drop ``cmeta:*`` attributes on and inside ``<math>`` that libcellml cannot read.
+
+        libcellml parses each ``<math>`` on its own, with only the MathML and
+        CellML namespaces declared: a ``cmeta:id`` there is an undefined
+        prefix, and declaring it instead fails the MathML DTD check.  The
+        attribute is metadata (an RDF anchor), never mathematics.
+        """
+        for m in re.finditer(r"<math\b[^>]*>.*?</math\s*>", self.masked, flags=re.S):
+            body = m.group(0)
+            if "xmlns:cmeta=" in body:
+                continue
+            for a in re.finditer(r"""\s+cmeta:[\w.-]+\s*=\s*(["']).*?\1""", body):
+                s, e = m.start() + a.start(), m.start() + a.end()
+                tag = body.rfind("<", 0, a.start())
+                element = re.match(r"<([\w:.-]+)", body[tag:]).group(1)
+                self.edit(s, e, "", s, "math-metadata",
+                          f"dropped {a.group(0).strip()} on <{element}> (metadata libcellml cannot read inside MathML)")
+
+    def ids(self):
+        seen: dict[str, int] = {}
+        for m in re.finditer(r"""(\s)((?:[A-Za-z_][\w.-]*:)?id)\s*=\s*(["'])(.*?)\3""", self.masked):
+            value = m.group(4)
+            new = value
+            kind = ""
+            if not _XML_NAME.match(value):
+                new = "id_" + re.sub(rf"[^{_NAME_START}0-9.\-]", "_", value)
+                kind = "invalid-id"
+            count = seen.get(new, 0)
+            seen[new] = count + 1
+            if count:
+                while f"{new}_{count + 1}" in seen:
+                    count += 1
+                new = f"{new}_{count + 1}"
+                seen[new] = 1
+                kind = kind or "duplicate-id"
+            if new != value:
+                s, e = m.start(4), m.end(4)
+                what = "not an XML name" if kind == "invalid-id" else "used more than once"
+                self.edit(s, e, new, m.start(), kind, f"{m.group(2)} '{value}' is {what}; now '{new}'")
+
+    def components(self):
+        for m in re.finditer(r"<component\b([^>]*?)(/?)>", self.masked):
+            name = re.search(r"""\bname\s*=\s*(["'])(.*?)\1""", m.group(1))
+            if m.group(2):
+                continue
+            end = self.masked.find("</component", m.end())
+            if end < 0:
+                continue
+            yield (name.group(2) if name else ""), m.end(), end
+
+    def time_initial_values(self):
+        for comp, start, end in self.components():
+            body = self.masked[start:end]
+            vois = set(re.findall(r"<bvar\b[^>]*>\s*<ci\b[^>]*>\s*([^<\s]+)\s*</ci>", body))
+            for v in re.finditer(r"<variable\b[^>]*>", body):
+                tag = v.group(0)
+                name = re.search(r"""\bname\s*=\s*(["'])(.*?)\1""", tag)
+                iv = re.search(r"""\s+initial_value\s*=\s*(["'])(.*?)\1""", tag)
+                if name and iv and name.group(2) in vois:
+                    s = start + v.start() + iv.start()
+                    self.edit(s, start + v.start() + iv.end(), "", start + v.start(), "time-initial-value",
+                              f"dropped initial_value=\"{iv.group(2)}\" of the variable of integration",
+                              comp, name.group(2))
+
+    def partialdiff(self):
+        for m in re.finditer(r"<apply\b[^>]*>\s*(<partialdiff\s*/>)", self.masked):
+            # the apply's children up to its first nested </apply> at depth 0
+            i, depth, pos = m.end(), 0, m.end()
+            bvars = 0
+            for t in re.finditer(r"<(/?)(apply|bvar)\b[^>]*?(/?)>", self.masked[pos:]):
+                closing, tag, selfclosing = t.group(1), t.group(2), t.group(3)
+                if tag == "bvar" and not closing and depth == 0:
+                    bvars += 1
+                if tag == "apply":
+                    if closing:
+                        if depth == 0:
+                            break
+                        depth -= 1
+                    elif not selfclosing:
+                        depth += 1
+            del i
+            if bvars == 1:
+                self.edit(m.start(1), m.end(1), "<diff/>", m.start(1), "partialdiff",
+                          "partialdiff with one bvar is the derivative diff")
+
+    def units(self, version: str):
+        used = set(re.findall(r"""\bunits\s*=\s*["']([^"']+)["']""", self.masked))
+        defined = set(re.findall(r"""<units\b[^>]*\bname\s*=\s*["']([^"']+)["']""", self.masked))
+        missing = sorted(u for u in used if u in KNOWN_UNITS and u not in defined and u not in STANDARD_UNITS)
+        if not missing:
+            return
+        model = re.search(r"<model\b[^>]*>", self.masked)
+        if model is None:
+            return
+        pos = model.end()
+        for u in missing:
+            body, note = KNOWN_UNITS[u]
+            self.edit(pos, pos, f'<units name="{u}">{body}</units>', model.start(), "units",
+                      f"units '{u}' used but not defined; defined as {note}")
+
+
+def declared_namespaces(text: str) -> dict[str, str]:
+    """Every ``xmlns:prefix="uri"`` declared in the file (the first for each prefix)."""
+    out: dict[str, str] = {}
+    for p, uri in re.findall(r"""\bxmlns:([A-Za-z_][\w.-]*)\s*=\s*["']([^"']*)["']""", _mask_comments(text)):
+        out.setdefault(p, uri)
+    return out
+
+
+def repair(text: str, file: str, version: str = "") -> tuple[str, list[Issue]]:
+    """Return the repaired text and one warning per repair."""
+    r = _Repairer(text, file)
+    r.e_notation()
+    r.math_metadata()
+    r.ids()
+    r.time_initial_values()
+    r.partialdiff()
+    r.units(version)
+    return r.result(), r.issues

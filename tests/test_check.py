@@ -1,0 +1,80 @@
+"""``myoforge check`` on the development set: every model gets the outcome we expect, with a message
+that names the file and what is wrong.  Expected outcomes are from the devset README (what libcellml
+0.7.2 and Myokit 1.39 do) and our own decisions, each with its reason."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import SHARED
+
+# devset folder key -> (outcome, fragments the message must contain, why)
+EXPECTED = {
+    "acid-base-physiology": ("rejected", ["imported file 'Units/Units.cellml' not found"], "imports absent"),
+    "activation-of-spak": ("rejected", ["imported file", "not found"], "imports absent"),
+    "bg-ca-leak": ("rejected", ["imported file 'units_and_constants/units_BG.cellml' not found"],
+                   "imports absent (libcellml analyses it with 0.0* factors)"),
+    "degradation-of-gfp": ("rejected", ["imported file", "not found"], "imports absent"),
+    "westermark-lansner": ("rejected", ["component 'interface', variable 'min_to_sec'", "fragment"],
+                           "an import fragment: its interface variables are connected to nothing"),
+    "bertram-sherman": ("rejected", ["component 'membrane', variable 'V'", "--parameter-file"],
+                        "initial values missing and IP3R equations that do not determine their variables"),
+    "herz-bonhoeffer": ("rejected", ["component 'vI', variable 'vI'", "--parameter-file"],
+                        "initial values and rate constants missing (a parameter file makes it run)"),
+    "razumova-bukatina": ("simulation_failed", ["first non-finite rate: d(equations/D)/dt"],
+                          "x_0 = 1e-16 in the exposure makes exp() overflow at t ~ 1 ms; libcellml's "
+                          "generated Python raises OverflowError at the same state"),
+    "a-0d-model-of-the-heart": ("simulation_failed", ["CVODE failed", "at t ="],
+                                "valve switching with a 1e-5 s relaxation: CVODE's corrector fails at t ~ 0.56 s "
+                                "(Myokit's CVODES gets through); not solved"),
+}
+
+
+def _key(path):
+    for key in EXPECTED:
+        if key in path:
+            return key
+    return None
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    if not SHARED.exists():
+        pytest.skip(f"no devset at {SHARED}")
+    out = tmp_path_factory.mktemp("check") / "devset.jsonl"
+    r = subprocess.run([sys.executable, "-m", "myoforge", "check", str(SHARED), "--report", str(out),
+                        "--timeout", "400", "--quiet"], capture_output=True, text=True, timeout=3000)
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    return rows, r.stdout
+
+
+def test_check_covers_every_file(report):
+    rows, stdout = report
+    assert len(rows) == len(list(SHARED.rglob("*.cellml")))
+    assert stdout.startswith(f"{len(rows)} models")
+
+
+def test_no_crash_no_timeout_no_compile_error(report):
+    rows, _ = report
+    bad = [(r["file"], r["outcome"], r["message"][:300]) for r in rows
+           if r["outcome"] in ("crash", "timeout", "compile_error")]
+    assert not bad
+
+
+def test_outcomes_and_messages(report):
+    rows, _ = report
+    wrong = []
+    for r in rows:
+        key = _key(r["file"])
+        outcome, fragments, _why = EXPECTED.get(key, ("simulated", [], "libcellml or Myokit accepts it"))
+        if r["outcome"] != outcome:
+            wrong.append((r["file"], r["outcome"], outcome, r["message"][:400]))
+            continue
+        if outcome != "simulated":
+            missing = [f for f in fragments if f not in r["message"]]
+            named = r["file"] in r["message"] or r["file"].rsplit("/", 1)[-1].split(".")[0] in r["message"]
+            if missing or not named:
+                wrong.append((r["file"], "message lacks", missing, r["message"][:400]))
+    assert not wrong
