@@ -19,7 +19,7 @@ from pathlib import Path
 import libcellml
 
 from .errors import CellMLError, Issue, UnsupportedModelError
-from .xmlscan import CELLML_NAMESPACES, _namespace, _read_text, _xml_root, scan_imports
+from .xmlscan import CELLML_NAMESPACES, _namespace, _read_text, _xml_root, locate_math_issues, scan_imports
 
 
 @dataclass
@@ -61,7 +61,10 @@ def _issue_from_libcellml(issue, file: str) -> Issue:
             component = c.name() if c is not None else ""
     except Exception:  # libcellml items are optional; the description still says it
         pass
-    return Issue(level, issue.description(), file, component, variable)
+    text = issue.description()
+    if len(text) > 400:  # the W3C DTD messages list every allowed element
+        text = text[:400] + " ..."
+    return Issue(level, text, file, component, variable)
 
 
 def _collect(logger, file: str) -> list[Issue]:
@@ -221,6 +224,8 @@ def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bo
     validator = libcellml.Validator()
     validator.validateModel(model)
     v_issues = _collect(validator, str(path))
+    if any(i.level == "error" for i in v_issues):
+        v_issues = locate_math_issues(v_issues, read_model_text(path, strict)[0])
     v_errors = [i for i in v_issues if i.level == "error"]
     if v_errors:
         raise CellMLError(f"{path}: the model is not valid CellML", v_errors)

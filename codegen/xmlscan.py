@@ -94,3 +94,89 @@ def scan_imports(path: Path, seen: tuple[Path, ...] = ()) -> list[Path]:
     return files
 
 
+
+
+class _Node:
+    __slots__ = ("tag", "line", "children", "text", "component")
+
+    def __init__(self, tag, line, component):
+        self.tag, self.line, self.children, self.text, self.component = tag, line, [], "", component
+
+
+def _math_elements(text: str) -> list:
+    """Every element inside <math>, as nodes with local tag, line, children, text, component."""
+    import xml.parsers.expat
+
+    parser = xml.parsers.expat.ParserCreate(namespace_separator=" ")
+    stack: list = []
+    nodes: list = []
+    component = [""]
+    depth_math = [0]
+
+    def start(name, attrs):
+        local = name.rsplit(" ", 1)[-1]
+        if local == "component":
+            component[0] = attrs.get("name", "")
+        if local == "math":
+            depth_math[0] += 1
+        node = _Node(local, parser.CurrentLineNumber, component[0])
+        if stack:
+            stack[-1].children.append(node)
+        stack.append(node)
+        if depth_math[0]:
+            nodes.append(node)
+
+    def end(name):
+        node = stack.pop()
+        if node.tag == "math":
+            depth_math[0] -= 1
+
+    def chars(data):
+        if stack:
+            stack[-1].text += data
+
+    parser.StartElementHandler, parser.EndElementHandler, parser.CharacterDataHandler = start, end, chars
+    parser.Parse(text, True)
+    return nodes
+
+
+def locate_math_issues(issues: list, text: str) -> list:
+    """Add the line and component to libcellml's MathML issues ("Math has a 'X' element ..."),
+    which name the element but not where it is."""
+    import re
+
+    wanted = [i for i in issues if not i.line and re.search(r"Math has an? '(\w+)' element", i.message)]
+    if not wanted:
+        return issues
+    try:
+        nodes = _math_elements(text)
+    except Exception:  # noqa: BLE001 - locating is a courtesy; the issue stands without it
+        return issues
+    out = []
+    for issue in issues:
+        m = re.search(r"Math has an? '(\w+)' element", issue.message) if issue in wanted else None
+        hit = None
+        if m:
+            tag = m.group(1)
+            arity = re.search(r"exactly (one|two) MathML sibling", issue.message)
+            for node in nodes:
+                if tag == "cn" and "text node" in issue.message:
+                    if node.tag == "cn" and not node.children and not re.fullmatch(
+                            r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*", node.text):
+                        hit = node
+                        break
+                elif arity:
+                    want = 1 if arity.group(1) == "one" else 2
+                    if node.tag == "apply" and node.children and node.children[0].tag == tag \
+                            and len(node.children) - 1 != want:
+                        hit = node
+                        break
+                elif node.tag == tag:
+                    hit = node
+                    break
+        if hit is not None:
+            out.append(Issue(issue.level, issue.message, issue.file, issue.component or hit.component,
+                             issue.variable, hit.line))
+        else:
+            out.append(issue)
+    return out

@@ -55,7 +55,7 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     cdef const double[::1] pp = p if p.shape[0] else np.zeros(1)
     cdef long stats[16]
     cdef double t_fail = 0.0
-    cdef char msg[256]
+    cdef char msg[512]
     pb.rhs = <mf_rhs_fn>PyCapsule_GetPointer(caps["rhs"], b"myoforge.rhs")
     pb.jac = <mf_jac_fn>PyCapsule_GetPointer(caps["jac"], b"myoforge.jac")
     pb.inputs = <mf_inputs_fn>PyCapsule_GetPointer(caps["inputs_default"], b"myoforge.inputs_default") if builtin_inputs else NULL
@@ -80,7 +80,7 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     pb.lsetup_frequency = lsetup_frequency
     cdef int status
     with nogil:
-        status = mf_cvode_solve(&pb, &y[0], &yo[0, 0] if t_out.shape[0] else NULL, stats, &t_fail, msg, 256)
+        status = mf_cvode_solve(&pb, &y[0], &yo[0, 0] if t_out.shape[0] else NULL, stats, &t_fail, msg, 512)
     result_stats = {name: int(stats[i]) for i, name in enumerate(STAT_NAMES)}
     if status < 0:
         raise RuntimeError("CVODE set-up failed: " + msg.decode())

@@ -320,11 +320,23 @@ def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
     if mode == "segments" and proto_list:
         mids = 0.5 * (edges[:-1] + edges[1:])
         u_seg = np.array([[pr.value(m) for pr in proto_list] for m in mids])
-    states_out, y_last, stats, failure = _cvode.solve(
-        kernel.module, np.ascontiguousarray(y), np.ascontiguousarray(p), u_seg, mode == "builtin",
-        np.ascontiguousarray(edges, dtype=float), np.ascontiguousarray(t_eval), float(rtol_v[0]),
-        np.ascontiguousarray(atol_v), float(max_step), int(max_steps),
-        **{k: int(v) for k, v in (options or {}).items()})
+    def run(opts):
+        return _cvode.solve(
+            kernel.module, np.ascontiguousarray(y), np.ascontiguousarray(p), u_seg, mode == "builtin",
+            np.ascontiguousarray(edges, dtype=float), np.ascontiguousarray(t_eval), float(rtol_v[0]),
+            np.ascontiguousarray(atol_v), float(max_step), int(max_steps), **{k: int(v) for k, v in opts.items()})
+
+    options = dict(options or {})
+    states_out, y_last, stats, failure = run(options)
+    fresh = {"jac_eval_frequency": 1, "lsetup_frequency": 1}
+    if failure is not None and "CV_CONV_FAILURE" in failure[1] and not (set(fresh) & set(options)):
+        # Newton failed with h at its minimum: typically a Jacobian kept from the other side of a
+        # state-dependent switch (a valve opening).  Retry once with a fresh Jacobian at every step.
+        first = failure
+        states_out, y_last, stats2, failure = run({**options, **fresh})
+        stats2["retried"] = (f"after {first[1].split(':')[0]} at t = {first[0]:.6g} with the default Jacobian "
+                             "reuse, integrated again with a fresh Jacobian every step")
+        stats = stats2
     if failure is not None:
         t_fail, message = failure
         u = np.array([pr.value(t_fail) for pr in proto_list])

@@ -28,6 +28,13 @@ typedef struct {
     int n, nnz;
 } mf_data;
 
+/* SUNDIALS prints its errors to stderr by default; keep the last one for our own message instead. */
+static void err_handler(int error_code, const char *module, const char *function, char *msg, void *eh_data)
+{
+    (void)error_code; (void)module; (void)function;
+    snprintf((char *)eh_data, 256, "%s", msg);
+}
+
 static void set_inputs(mf_data *d, double t)
 {
     if (d->inputs) {
@@ -88,6 +95,8 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     CHECK(CVodeInit(mem, f_cb, pb->edges[0], yv), "CVodeInit");
     CHECK(CVodeSVtolerances(mem, pb->rtol, atol), "CVodeSVtolerances");
     CHECK(CVodeSetUserData(mem, &d), "CVodeSetUserData");
+    char last_error[256] = "";
+    CHECK(CVodeSetErrHandlerFn(mem, err_handler, last_error), "CVodeSetErrHandlerFn");
     A = SUNSparseMatrix(n, n, pb->nnz > 0 ? pb->nnz : 1, CSR_MAT, ctx);
     LS = SUNLinSol_KLU(yv, A, ctx);
     if (!A || !LS) { snprintf(message, message_len, "cannot create the KLU solver"); status = -1; goto done; }
@@ -116,7 +125,8 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
             double tout = has_out ? pb->t_out[k_out] : b;
             int flag = CVode(mem, tout, yv, &t, CV_NORMAL);
             if (flag < 0) {
-                snprintf(message, message_len, "%s", CVodeGetReturnFlagName(flag));
+                snprintf(message, message_len, "%s%s%s", CVodeGetReturnFlagName(flag),
+                         last_error[0] ? ": " : "", last_error);
                 *t_fail = t;
                 status = 1;
                 goto segment_stats;

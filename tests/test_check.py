@@ -25,9 +25,6 @@ EXPECTED = {
     "razumova-bukatina": ("simulation_failed", ["first non-finite rate: d(equations/D)/dt"],
                           "x_0 = 1e-16 in the exposure makes exp() overflow at t ~ 1 ms; libcellml's "
                           "generated Python raises OverflowError at the same state"),
-    "a-0d-model-of-the-heart": ("simulation_failed", ["CVODE failed", "at t ="],
-                                "valve switching with a 1e-5 s relaxation: CVODE's corrector fails at t ~ 0.56 s "
-                                "(Myokit's CVODES gets through); not solved"),
 }
 
 

@@ -207,8 +207,9 @@ def test_incompatible_units_are_warned_with_both_definitions(tmp_path):
     text = f.read_text().replace('<variable name="k" units="per_s"', '<variable name="k" units="volt"')
     f.write_text(text)
     a = analyse_model(f)
-    units_warnings = [str(w) for w in a.warnings if "units" in str(w).lower()]
-    assert units_warnings, [str(w) for w in a.warnings]
+    units_warnings = [str(w) for w in a.warnings if "not equivalent" in str(w)]
+    assert len(units_warnings) == 1, [str(w) for w in a.warnings]
+    assert "'second^-1'" in units_warnings[0] and "'volt'" in units_warnings[0] and "component 'c'" in units_warnings[0]
 
 
 def test_import_cycle_is_reported_by_name(tmp_path):

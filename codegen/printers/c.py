@@ -75,7 +75,7 @@ def c_identifier(name: str, taken: set) -> str:
 
 def comment_safe(text: str) -> str:
     """Text that can stand inside a C block comment."""
-    return re.sub(r"[^A-Za-z0-9_./ \[\]-]", "?", text).replace("*/", "?/")
+    return re.sub(r"[^A-Za-z0-9_./ \[\]();,:=+-]", "?", text).replace("*/", "?/")
 
 
 class CKernelPrinter(C99CodePrinter):
@@ -213,7 +213,7 @@ class KernelSource:
         ir = self.ir
         nnz = ir.jacobian.nnz if ir.jacobian is not None else 0
         guard = self.prefix.upper() + "_H"
-        lines = [f"/* {banner} */", f"#ifndef {guard}", f"#define {guard}", ""]
+        lines = [f"/* {comment_safe(banner)} */", f"#ifndef {guard}", f"#define {guard}", ""]
         lines += [
             f"#define {self.prefix.upper()}_N_STATES {ir.n_states}",
             f"#define {self.prefix.upper()}_N_PARAMETERS {len(ir.parameters)}",
@@ -230,7 +230,7 @@ class KernelSource:
     def source(self, banner: str, header_name: str) -> str:
         ir = self.ir
         sig = self.signatures()
-        out = [f"/* {banner} */", f'#include "{header_name}"', PREAMBLE]
+        out = [f"/* {comment_safe(banner)} */", f'#include "{header_name}"', PREAMBLE]
         jac = ir.jacobian
         nnz = jac.nnz if jac is not None else 0
         indptr = jac.indptr(ir.n_states) if jac is not None else [0] * (ir.n_states + 1)
