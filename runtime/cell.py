@@ -337,6 +337,9 @@ def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         stats2["retried"] = (f"after {first[1].split(':')[0]} at t = {first[0]:.6g} with the default Jacobian "
                              "reuse, integrated again with a fresh Jacobian every step")
         stats = stats2
+        if failure is not None:
+            failure = (failure[0], f"{failure[1]} (after a retry with a fresh Jacobian every step; the first "
+                                   f"attempt failed at t = {first[0]:.6g})")
     if failure is not None:
         t_fail, message = failure
         u = np.array([pr.value(t_fail) for pr in proto_list])

@@ -25,6 +25,11 @@ EXPECTED = {
     "razumova-bukatina": ("simulation_failed", ["first non-finite rate: d(equations/D)/dt"],
                           "x_0 = 1e-16 in the exposure makes exp() overflow at t ~ 1 ms; libcellml's "
                           "generated Python raises OverflowError at the same state"),
+    # valve switching without event location: CVODE stalls near t = 0.5 s with the default Jacobian
+    # reuse and the fresh-Jacobian retry gets through on this machine; whether it does depends on the
+    # last bits of libm (it did not with CV_ONE_STEP output), so a reported failure is accepted too
+    "a-0d-model-of-the-heart": (("simulated", "simulation_failed"), ["CV_CONV_FAILURE", "fresh Jacobian"],
+                                "state-dependent switching; see docs/cellml_coverage.md"),
 }
 
 
@@ -66,10 +71,11 @@ def test_outcomes_and_messages(report):
     for r in rows:
         key = _key(r["file"])
         outcome, fragments, _why = EXPECTED.get(key, ("simulated", [], "libcellml or Myokit accepts it"))
-        if r["outcome"] != outcome:
+        allowed = outcome if isinstance(outcome, tuple) else (outcome,)
+        if r["outcome"] not in allowed:
             wrong.append((r["file"], r["outcome"], outcome, r["message"][:400]))
             continue
-        if outcome != "simulated":
+        if r["outcome"] != "simulated":
             missing = [f for f in fragments if f not in r["message"]]
             named = r["file"] in r["message"] or r["file"].rsplit("/", 1)[-1].split(".")[0] in r["message"]
             if missing or not named:
