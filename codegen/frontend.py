@@ -13,6 +13,7 @@ files.  Missing imported files are found by the static scan instead.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -213,6 +214,40 @@ def _with_hint(model, issue: Issue) -> Issue:
     return Issue(issue.level, f"{issue.message} ({hint})", issue.file, issue.component, issue.variable, issue.line)
 
 
+_UNITS_MISMATCH = re.compile(r"Variable '([^']+)' in component '([^']+)' has units of '([^']+)' and an equivalent "
+                            r"variable '([^']+)' in component '([^']+)' with non-matching units of '([^']+)'")
+
+
+def _pass_unconverted(model, issues, validator, file):
+    """Lenient: connected variables whose units cannot be converted (invalid CellML).
+
+    The first variable takes the second's units, so the value passes between
+    the components unconverted, as a tool without units checking would pass
+    it; each case is reported as a warning naming both variables and units.
+    The analyser then checks the equations' units again and warns where they
+    no longer agree.  ``strict`` keeps these as errors.
+    """
+    notes = []
+    for i in issues:
+        m = _UNITS_MISMATCH.search(i.message) if i.level == "error" else None
+        if not m:
+            continue
+        var_a, comp_a, units_a, var_b, comp_b, units_b = m.groups()
+        try:
+            a = find_variable(model, f"{comp_a}/{var_a}", file)
+            b = find_variable(model, f"{comp_b}/{var_b}", file)
+        except CellMLError:
+            continue
+        a.setUnits(b.units())
+        notes.append(Issue("warning", f"repaired (units-mismatch): {comp_a}/{var_a} in '{units_a}' is connected to "
+                           f"{comp_b}/{var_b} in '{units_b}', which cannot be converted; the value is passed "
+                           "unconverted (--strict makes this an error)", file, comp_a, var_a))
+    if not notes:
+        return issues
+    validator.validateModel(model)
+    return notes + _collect(validator, file)
+
+
 def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bool = False, values=None,
                   values_source: str = "") -> AnalysedModel:
     """Parse, validate and analyse; ``externals`` become analyser external variables.
@@ -226,6 +261,8 @@ def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bo
     v_issues = _collect(validator, str(path))
     if any(i.level == "error" for i in v_issues):
         v_issues = locate_math_issues(v_issues, read_model_text(path, strict)[0])
+    if not strict and any(i.level == "error" and "non-matching units" in i.message for i in v_issues):
+        v_issues = _pass_unconverted(model, v_issues, validator, str(path))
     v_errors = [i for i in v_issues if i.level == "error"]
     if v_errors:
         raise CellMLError(f"{path}: the model is not valid CellML", v_errors)

@@ -221,3 +221,24 @@ def test_import_cycle_is_reported_by_name(tmp_path):
     with pytest.raises(CellMLError, match="import cycle") as info:
         analyse_model(tmp_path / "a.cellml")
     assert "a.cellml -> " in str(info.value) and "b.cellml" in str(info.value)
+
+
+def test_unconvertible_units_across_a_connection_warn_and_pass_the_value(tmp_path):
+    """k in mV connected to k in second: invalid CellML (libcellml's validator and analyser refuse it).
+    Lenient: a warning naming both variables and units, the value passed unconverted."""
+    f = tmp_path / "u.cellml"
+    f.write_text(HEAD + '''
+<units name="mV"><unit units="volt" prefix="milli"/></units>
+<component name="a"><variable name="t" units="second" public_interface="out"/>
+ <variable name="x" units="dimensionless" initial_value="1" public_interface="out"/>
+ <variable name="k" units="mV" public_interface="in"/>
+ <math xmlns="http://www.w3.org/1998/Math/MathML"><apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>x</ci></apply><ci>k</ci></apply></math></component>
+<component name="b"><variable name="k" units="second" initial_value="2" public_interface="out"/></component>
+<connection><map_components component_1="a" component_2="b"/><map_variables variable_1="k" variable_2="k"/></connection>
+</model>''')
+    with pytest.raises(CellMLError, match="non-matching units of 'second'"):
+        analyse_model(f, strict=True)
+    a = analyse_model(f)
+    notes = [str(w) for w in a.warnings if "units-mismatch" in w.message]
+    assert len(notes) == 1 and "a/k in 'mV'" in notes[0] and "b/k in 'second'" in notes[0]
+    assert compiled(f).rhs(0.0, np.array([1.0]))[0] == 2.0
