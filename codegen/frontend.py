@@ -87,16 +87,20 @@ def read_model_text(path, strict: bool = False) -> tuple[str, list[Issue]]:
 
 
 def _equivalence_set(var) -> list:
-    seen, todo = [var], [var]
+    """``var`` first, then every variable connected to it (directly or through others)."""
+    def key(v):
+        return (v.parent().name() if v.parent() is not None else "", v.name())
+
+    seen, todo, found = {key(var)}, [var], [var]
     while todo:
         v = todo.pop()
         for i in range(v.equivalentVariableCount()):
             e = v.equivalentVariable(i)
-            if not any(e is s or (e.name() == s.name() and e.parent() is not None and s.parent() is not None
-                                  and e.parent().name() == s.parent().name()) for s in seen):
-                seen.append(e)
+            if key(e) not in seen:
+                seen.add(key(e))
                 todo.append(e)
-    return seen
+                found.append(e)
+    return found
 
 
 def apply_values(model, values: dict, file: str, source: str) -> list[Issue]:
@@ -115,8 +119,8 @@ def apply_values(model, values: dict, file: str, source: str) -> list[Issue]:
                                 *qname.rsplit("/", 1) if "/" in qname else ("", qname)))
             continue
         comp, name = qname.rsplit("/", 1)
-        for other in _equivalence_set(var):
-            if other is not var and other.initialValue() != "":
+        for other in _equivalence_set(var)[1:]:
+            if other.initialValue() != "":
                 where = f"{other.parent().name()}/{other.name()}" if other.parent() is not None else other.name()
                 notes.append(Issue("warning", f"set (parameter-file): initial value {other.initialValue()} of the "
                                    f"connected {where} removed, the value is taken from {source}", file, comp, name))

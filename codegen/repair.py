@@ -33,8 +33,6 @@ from dataclasses import dataclass
 
 from .errors import Issue
 
-CMETA_NS = "http://www.cellml.org/metadata/1.0#"
-
 # Units libcellml knows (CellML 2.0 standard units, with both spellings).
 STANDARD_UNITS = {
     "ampere", "becquerel", "candela", "coulomb", "dimensionless", "farad", "gram", "gray", "henry",
@@ -54,6 +52,9 @@ KNOWN_UNITS = {
 
 _NAME_START = r"A-Za-z_\u00C0-\u02FF\u0370-\u1FFF"
 _XML_NAME = re.compile(rf"^[{_NAME_START}][{_NAME_START}0-9.\-\u00B7]*$")
+
+
+_APPLY_OR_BVAR = re.compile(r"<(/?)(apply|bvar)\b[^>]*?(/?)>")
 
 
 @dataclass
@@ -176,9 +177,9 @@ class _Repairer:
     def partialdiff(self):
         for m in re.finditer(r"<apply\b[^>]*>\s*(<partialdiff\s*/>)", self.masked):
             # the apply's children up to its first nested </apply> at depth 0
-            i, depth, pos = m.end(), 0, m.end()
+            depth, pos = 0, m.end()
             bvars = 0
-            for t in re.finditer(r"<(/?)(apply|bvar)\b[^>]*?(/?)>", self.masked[pos:]):
+            for t in _APPLY_OR_BVAR.finditer(self.masked, pos):
                 closing, tag, selfclosing = t.group(1), t.group(2), t.group(3)
                 if tag == "bvar" and not closing and depth == 0:
                     bvars += 1
@@ -189,12 +190,11 @@ class _Repairer:
                         depth -= 1
                     elif not selfclosing:
                         depth += 1
-            del i
             if bvars == 1:
                 self.edit(m.start(1), m.end(1), "<diff/>", m.start(1), "partialdiff",
                           "partialdiff with one bvar is the derivative diff")
 
-    def units(self, version: str):
+    def units(self):
         used = set(re.findall(r"""\bunits\s*=\s*["']([^"']+)["']""", self.masked))
         defined = set(re.findall(r"""<units\b[^>]*\bname\s*=\s*["']([^"']+)["']""", self.masked))
         missing = sorted(u for u in used if u in KNOWN_UNITS and u not in defined and u not in STANDARD_UNITS)
@@ -210,15 +210,7 @@ class _Repairer:
                       f"units '{u}' used but not defined; defined as {note}")
 
 
-def declared_namespaces(text: str) -> dict[str, str]:
-    """Every ``xmlns:prefix="uri"`` declared in the file (the first for each prefix)."""
-    out: dict[str, str] = {}
-    for p, uri in re.findall(r"""\bxmlns:([A-Za-z_][\w.-]*)\s*=\s*["']([^"']*)["']""", _mask_comments(text)):
-        out.setdefault(p, uri)
-    return out
-
-
-def repair(text: str, file: str, version: str = "") -> tuple[str, list[Issue]]:
+def repair(text: str, file: str) -> tuple[str, list[Issue]]:
     """Return the repaired text and one warning per repair."""
     r = _Repairer(text, file)
     r.e_notation()
@@ -226,5 +218,5 @@ def repair(text: str, file: str, version: str = "") -> tuple[str, list[Issue]]:
     r.ids()
     r.time_initial_values()
     r.partialdiff()
-    r.units(version)
+    r.units()
     return r.result(), r.issues

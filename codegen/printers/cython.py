@@ -147,22 +147,24 @@ def inputs_default(double t, const double[::1] p=_DEFAULT_P, out=None):
     return out
 
 
+cdef inline void _check_rows(const double[:, ::1] a, Py_ssize_t m, Py_ssize_t n, str what) except *:
+    if a.shape[0] != m or a.shape[1] != n:
+        raise ValueError(f"{{what}} must have shape ({{m}}, {{n}}), got ({{a.shape[0]}}, {{a.shape[1]}})")
+
+
 def outputs_trajectory(const double[::1] t, const double[:, ::1] y, const double[::1] p=_DEFAULT_P, u=None, out=None):
     """Outputs along a trajectory: row i of ``y`` (m, N_STATES) and ``u`` (m, N_INPUTS) at ``t[i]``."""
     cdef Py_ssize_t m = t.shape[0], i
-    if y.shape[0] != m or y.shape[1] != N_STATES:
-        raise ValueError(f"y must have shape ({{m}}, {{N_STATES}}), got ({{y.shape[0]}}, {{y.shape[1]}})")
+    _check_rows(y, m, N_STATES, "y")
     _check(p, N_PARAMETERS, "p")
     if u is None:
         u = _np.zeros((m, N_INPUTS))
     cdef const double[:, ::1] uu = u
-    if uu.shape[0] != m or uu.shape[1] != N_INPUTS:
-        raise ValueError(f"u must have shape ({{m}}, {{N_INPUTS}})")
+    _check_rows(uu, m, N_INPUTS, "u")
     if out is None:
         out = _np.empty((m, N_OUTPUTS))
     cdef double[:, ::1] o = out
-    if o.shape[0] != m or o.shape[1] != N_OUTPUTS:
-        raise ValueError(f"out must have shape ({{m}}, {{N_OUTPUTS}})")
+    _check_rows(o, m, N_OUTPUTS, "out")
     if m == 0 or N_OUTPUTS == 0:
         return out
     with nogil:
@@ -178,8 +180,7 @@ def inputs_default_trajectory(const double[::1] t, const double[::1] p=_DEFAULT_
     if out is None:
         out = _np.empty((m, N_INPUTS))
     cdef double[:, ::1] o = out
-    if o.shape[0] != m or o.shape[1] != N_INPUTS:
-        raise ValueError(f"out must have shape ({{m}}, {{N_INPUTS}})")
+    _check_rows(o, m, N_INPUTS, "out")
     if m == 0 or N_INPUTS == 0:
         return out
     with nogil:
