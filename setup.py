@@ -57,6 +57,10 @@ class BuildKernels(build_ext):
                 extra_compile_args=list(codegen.build.kernel_cflags()),
                 libraries=["mvec", "m"],
             ))
+        exts.append(Extension(
+            "myoforge.runtime._batch", ["runtime/_batch.pyx", "runtime/batch_solver.c"],
+            include_dirs=["runtime"], extra_compile_args=["-O2"],
+        ))
         cvode = cvode_extension()
         if cvode is not None:
             exts.append(cvode)

@@ -82,6 +82,7 @@ class ModelIR:
     variables: dict = field(default_factory=dict)  # Symbol -> Var for every named symbol
     input_defaults: tuple = ()  # per input: sympy expr in t/parameters (built-in stimulus) or None
     jacobian: Jacobian | None = None
+    lu: object | None = None  # passes.sparse_lu.SparseLU: the plan of I - gamma*J's factorisation
     breakpoints: tuple[float, ...] = ()
     cse: tuple[tuple[sp.Symbol, sp.Expr], ...] | None = None  # joint CSE replacements, if run
     passes_run: tuple[str, ...] = ()

@@ -5,6 +5,7 @@ DEFAULT_PASSES = (
     "fix_singularities",
     "find_time_breakpoints",
     "build_jacobian",
+    "plan_sparse_lu",
     "cse",
     "rewrite_for_c",
 )

@@ -23,3 +23,33 @@ def plot_cell(result, path, variables=None, title=None):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_fibre(result, path, positions=None, title=None):
+    """Space-time map of V and the APs at chosen positions (mm; default 1/4, 1/2, 3/4 of the fibre)."""
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if positions is None:
+        positions = [result.x[-1] * f for f in (0.25, 0.5, 0.75)]
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 7))
+    top = result.propagated_peak() if np.isfinite(result.propagated_peak()) else float(np.max(result.V))
+    im = a.pcolormesh(result.x, result.t, result.V, shading="auto", cmap="viridis",
+                      vmin=float(np.min(result.V)), vmax=top + 10.0)
+    fig.colorbar(im, ax=a, label="V [mV] (the stimulated node's overshoot clipped)", extend="max")
+    a.set_xlabel("x [mm]")
+    a.set_ylabel("t [ms]")
+    for xp in positions:
+        i = result.node(xp)
+        b.plot(result.t, result.V[:, i], lw=1, label=f"x = {result.x[i]:.2f} mm")
+    b.set_xlabel("t [ms]")
+    b.set_ylabel("V [mV]")
+    b.grid(alpha=0.3)
+    b.legend()
+    fig.suptitle(title or f"{result.model} fibre, dx = {result.settings['dx']} mm, dt = {result.settings['dt']} ms")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -13,6 +13,7 @@ from .cse import eliminate_common_subexpressions
 from .fold import fold_constants
 from .jacobian import build_jacobian
 from .rewrite import rewrite_for_c
+from .sparse_lu import plan_sparse_lu
 from .singularities import fix_singularities
 
 PASSES = {
@@ -20,6 +21,7 @@ PASSES = {
     "fix_singularities": fix_singularities,
     "find_time_breakpoints": find_time_breakpoints,
     "build_jacobian": build_jacobian,
+    "plan_sparse_lu": plan_sparse_lu,
     "cse": eliminate_common_subexpressions,
     "rewrite_for_c": rewrite_for_c,
 }

@@ -8,7 +8,14 @@ Kernel ABI (``P`` is the module prefix)::
     void P_inputs_default(double t, const double *p, double *u);
     void P_rhs_batch(int n, double t, const double *y, const double *p, const double *u, double *dydt);
     void P_jac_batch(int n, double t, const double *y, const double *p, const double *u, double *jv);
+    void P_lu_factor_batch(int n, const double *gamma, const double *jv, double *lu);
+    void P_lu_solve_batch(int n, const double *lu, double *x);
     extern const int P_jac_indptr[], P_jac_indices[];
+
+``lu_factor_batch`` factorises ``I - gamma[c]*J`` of each cell (``jv`` from
+``jac_batch``) into ``lu`` (LU_NNZ values per cell, SoA) by the static plan of
+:mod:`..passes.sparse_lu`, as straight-line code; ``lu_solve_batch``
+overwrites ``x`` (SoA, like ``y``) with the solution of ``(I - gamma*J) z = x``.
 
 Batch arrays are structure-of-arrays: state ``j`` of cell ``c`` is
 ``y[j*n + c]`` (likewise ``p``, ``u``, ``dydt``; Jacobian entry ``k`` is
@@ -207,6 +214,8 @@ class KernelSource:
             f"void {p}_inputs_default(double t, const double *p, double *u)",
             f"void {p}_rhs_batch({b}, double *restrict dydt)",
             f"void {p}_jac_batch({b}, double *restrict jv)",
+            f"void {p}_lu_factor_batch(int n, const double *restrict gamma, const double *restrict jv, double *restrict lu)",
+            f"void {p}_lu_solve_batch(int n, const double *restrict lu, double *restrict x)",
         ]
 
     def header(self, banner: str) -> str:
@@ -220,6 +229,7 @@ class KernelSource:
             f"#define {self.prefix.upper()}_N_INPUTS {len(ir.inputs)}",
             f"#define {self.prefix.upper()}_N_OUTPUTS {len(ir.outputs)}",
             f"#define {self.prefix.upper()}_JAC_NNZ {nnz}",
+            f"#define {self.prefix.upper()}_LU_NNZ {ir.lu.nnz if ir.lu is not None else 0}",
             "",
         ]
         lines += [sig + ";" for sig in self.signatures()]
@@ -251,7 +261,53 @@ class KernelSource:
         out += self._emit_defaults(sig[3])
         out += self._emit(sig[4], rhs_b, True)
         out += self._emit(sig[5], jv_b, True)
+        out += self._emit_lu(sig[6], sig[7])
         return "\n".join(out) + "\n"
+
+    def _emit_lu(self, factor_sig, solve_sig):
+        """Straight-line factorisation and solve of I - gamma*J by the static plan."""
+        lu = self.ir.lu
+        if lu is None or self.ir.n_states == 0:
+            return [factor_sig, "{", "    (void)n; (void)gamma; (void)jv; (void)lu;", "}", "",
+                    solve_sig, "{", "    (void)n; (void)lu; (void)x;", "}", ""]
+        index = lu.slot_map()
+        from_jac = {s: k for k, s in enumerate(lu.jac_slot)}
+        diag = set(lu.diag_slot)
+        a = [f"a{s}" for s in range(lu.nnz)]
+        lines = [factor_sig, "{", "    #pragma omp simd", "    for (int c = 0; c < n; ++c) {",
+                 "        const double g = gamma[c];"]
+        for s in range(lu.nnz):
+            k = from_jac.get(s)
+            term = f"-g*jv[{k}*n + c]" if k is not None else ""
+            if s in diag:
+                term = "1.0" + (f" {term[0]} {term[1:]}" if term else "")
+            lines.append(f"        double {a[s]} = {term or '0.0'};")
+        for piv, below, right in lu.steps():
+            d = index[(piv, piv)]
+            lines.append(f"        {a[d]} = 1.0/{a[d]};")
+            for r in below:
+                lrk = index[(r, piv)]
+                lines.append(f"        {a[lrk]} *= {a[d]};")
+                for cc in right:
+                    lines.append(f"        {a[index[(r, cc)]]} -= {a[lrk]}*{a[index[(piv, cc)]]};")
+        for s in range(lu.nnz):
+            lines.append(f"        lu[{s}*n + c] = {a[s]};")
+        lines += ["    }", "}", ""]
+
+        steps = lu.steps()
+        lines += [solve_sig, "{", "    #pragma omp simd", "    for (int c = 0; c < n; ++c) {"]
+        for i in range(self.ir.n_states):
+            lines.append(f"        double x{i} = x[{i}*n + c];")
+        for piv, below, _ in steps:  # forward: L z = x (unit diagonal)
+            for r in below:
+                lines.append(f"        x{r} -= lu[{index[(r, piv)]}*n + c]*x{piv};")
+        for piv, _, right in reversed(steps):  # backward: U x = z
+            acc = "".join(f" - lu[{index[(piv, cc)]}*n + c]*x{cc}" for cc in right)
+            lines.append(f"        x{piv} = (x{piv}{acc})*lu[{index[(piv, piv)]}*n + c];")
+        for i in range(self.ir.n_states):
+            lines.append(f"        x[{i}*n + c] = x{i};")
+        lines += ["    }", "}", ""]
+        return lines
 
     def _emit(self, signature, results, batch):
         lines = [signature, "{"]

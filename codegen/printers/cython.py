@@ -29,6 +29,8 @@ cdef extern from "{header}" nogil:
     void {p}_inputs_default(double t, const double *p, double *u)
     void {p}_rhs_batch(int n, double t, const double *y, const double *p, const double *u, double *dydt)
     void {p}_jac_batch(int n, double t, const double *y, const double *p, const double *u, double *jv)
+    void {p}_lu_factor_batch(int n, const double *gamma, const double *jv, double *lu)
+    void {p}_lu_solve_batch(int n, const double *lu, double *x)
     const int {p}_jac_indptr[]
     const int {p}_jac_indices[]
 
@@ -53,6 +55,8 @@ N_PARAMETERS = {n_params}
 N_INPUTS = {n_inputs}
 N_OUTPUTS = {n_outputs}
 JAC_NNZ = {nnz}
+LU_NNZ = {lu_nnz}
+LU_ORDER = tuple(METADATA["lu_order"])
 JAC_INDPTR = _np.array(METADATA["jac_indptr"], dtype=_np.int32)
 JAC_INDICES = _np.array(METADATA["jac_indices"], dtype=_np.int32)
 for _a in (JAC_INDPTR, JAC_INDICES):
@@ -230,6 +234,34 @@ def jacobian_batch(double t, const double[:, ::1] y, const double[:, ::1] p, con
     return out
 
 
+def lu_factor_batch(const double[::1] gamma, const double[:, ::1] jv, out=None):
+    """LU factors of I - gamma[c]*J for n cells (``jv`` of shape (JAC_NNZ, n)); shape (LU_NNZ, n)."""
+    cdef int n = gamma.shape[0]
+    if jv.shape[0] != JAC_NNZ or jv.shape[1] != n:
+        raise ValueError(f"jv must have shape ({{JAC_NNZ}}, {{n}}), got ({{jv.shape[0]}}, {{jv.shape[1]}})")
+    if out is None:
+        out = _np.empty((LU_NNZ, n))
+    cdef double[:, ::1] o = out
+    if o.shape[0] != LU_NNZ or o.shape[1] != n:
+        raise ValueError("out has the wrong shape")
+    if n == 0 or LU_NNZ == 0:
+        return out
+    with nogil:
+        {p}_lu_factor_batch(n, &gamma[0], &jv[0, 0] if {nnz} else NULL, &o[0, 0])
+    return out
+
+
+def lu_solve_batch(const double[:, ::1] lu, double[:, ::1] x):
+    """Overwrite ``x`` (N_STATES, n) with the solution of (I - gamma*J) z = x, given ``lu_factor_batch``'s factors."""
+    cdef int n = x.shape[1]
+    if x.shape[0] != N_STATES or lu.shape[0] != LU_NNZ or lu.shape[1] != n:
+        raise ValueError("lu must have shape (LU_NNZ, n) and x (N_STATES, n)")
+    if n == 0 or LU_NNZ == 0:
+        return
+    with nogil:
+        {p}_lu_solve_batch(n, &lu[0, 0], &x[0, 0])
+
+
 def c_functions():
     """The raw C kernels as PyCapsules named ``myoforge.<kernel>``, for C-level integrators."""
     return {{
@@ -239,6 +271,8 @@ def c_functions():
         "inputs_default": PyCapsule_New(<void *>{p}_inputs_default, b"myoforge.inputs_default", NULL),
         "rhs_batch": PyCapsule_New(<void *>{p}_rhs_batch, b"myoforge.rhs_batch", NULL),
         "jac_batch": PyCapsule_New(<void *>{p}_jac_batch, b"myoforge.jac_batch", NULL),
+        "lu_factor_batch": PyCapsule_New(<void *>{p}_lu_factor_batch, b"myoforge.lu_factor_batch", NULL),
+        "lu_solve_batch": PyCapsule_New(<void *>{p}_lu_solve_batch, b"myoforge.lu_solve_batch", NULL),
     }}
 '''
 
@@ -259,6 +293,7 @@ def metadata(ir, generator: str) -> dict:
         "jac_indptr": indptr,
         "jac_indices": list(jac.cols) if jac is not None else [],
         "time_breakpoints": list(ir.breakpoints),
+        "lu_order": list(ir.lu.order) if ir.lu is not None else [],
         "passes": list(ir.passes_run),
     }
 
@@ -276,4 +311,5 @@ def wrapper_source(ir, prefix: str, header: str, banner: str, generator: str) ->
         n_inputs=len(ir.inputs),
         n_outputs=len(ir.outputs),
         nnz=ir.jacobian.nnz if ir.jacobian is not None else 0,
+        lu_nnz=ir.lu.nnz if ir.lu is not None else 0,
     )

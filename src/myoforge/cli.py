@@ -4,6 +4,8 @@
     myoforge generate MODEL.cellml [--input C/V]... [--parameter C/V]... [--output C/V]... -o DIR
     myoforge compile MODEL.cellml [same options]
     myoforge simulate-cell MODEL --duration MS [--protocol P] [--rtol R --atol A] [--plot out.png] [--save out.npz]
+    myoforge simulate-fibre --model shorten_fast --length 32 --dx 0.0625 --duration 30 [--stimulus end|centre]
+                            [--firing-times T1,T2,...] [--split godunov|strang] [--save out.npz] [--plot out.png]
     myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
 
 Every command that reads a CellML file takes ``--strict`` (no lenient
@@ -115,6 +117,43 @@ def _cmd_simulate_cell(args):
     return 0
 
 
+def _cmd_simulate_fibre(args):
+    import numpy as np
+
+    from myoforge.runtime.fibre import simulate_fibre
+
+    kernel = _load_kernel(args.model, ((), (), ()), args.strict, args.parameter_file)
+    stim = args.stimulus if args.stimulus in ("end", "centre", "center") else int(args.stimulus)
+    firing = [float(v) for v in args.firing_times.replace(";", ",").split(",") if v.strip()]
+    theta = {"implicit-euler": 1.0, "crank-nicolson": 0.5}[args.diffusion]
+    result = simulate_fibre(kernel, args.duration, length=args.length, dx=args.dx, stimulus=stim,
+                            firing_times=firing, dt=args.dt, splitting=args.split, theta=theta,
+                            coupling=args.coupling, reaction=args.reaction, dt_record=args.dt_record,
+                            progress=True)
+    st = result.stats
+    print(f"{result.model}: {len(result.x)} nodes, dx = {args.dx} mm, dt = {args.dt} ms, {args.split} splitting, "
+          f"{args.reaction} reaction")
+    print(f"propagated AP peak = {result.propagated_peak():.2f} mV (median over nodes > 2 mm from the stimulus); "
+          f"at the stimulated node {result.peak_V[result.stimulus_node]:.1f} mV; activated nodes: "
+          f"{int(np.isfinite(result.activation_time).sum())}/{len(result.x)}")
+    try:
+        print(f"conduction velocity = {result.conduction_velocity():.4f} m/s (activation times at 1/4 and 3/4 of "
+              f"the way from the stimulus)")
+    except ValueError as exc:
+        print(f"conduction velocity: {exc}")
+    print(f"time: {st['wall_seconds']:.2f} s wall (reaction {st['reaction']:.2f} s, diffusion {st['diffusion']:.2f} s, "
+          f"extracellular {st['extracellular']:.2f} s)")
+    if args.save:
+        result.save(args.save)
+        print(f"saved {args.save}")
+    if args.plot:
+        from myoforge.runtime.plot import plot_fibre
+
+        plot_fibre(result, args.plot)
+        print(f"plot written to {args.plot}")
+    return 0
+
+
 def _cmd_check(args):
     from myoforge.check import run_check, summary
 
@@ -166,6 +205,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--save", default=None, metavar="NPZ|CSV")
     _roles(s)
     s.set_defaults(func=_cmd_simulate_cell)
+
+    s = sub.add_parser("simulate-fibre", help="simulate one fibre (1D bidomain, operator splitting)")
+    s.add_argument("--model", default="shorten_fast", help="bundled model name or a CellML file")
+    s.add_argument("--length", type=float, default=32.0, help="mm (default 32)")
+    s.add_argument("--dx", type=float, default=0.0625, help="grid spacing in mm (default 0.0625)")
+    s.add_argument("--duration", type=float, required=True, help="ms")
+    s.add_argument("--dt", type=float, default=0.01, help="splitting time step in ms (default 0.01)")
+    s.add_argument("--stimulus", default="end", help="end | centre | a node index (default end)")
+    s.add_argument("--firing-times", default="0", help="stimulus times in ms, comma-separated (default 0)")
+    s.add_argument("--split", choices=("godunov", "strang"), default="godunov")
+    s.add_argument("--diffusion", choices=("implicit-euler", "crank-nicolson"), default="implicit-euler")
+    s.add_argument("--coupling", choices=("lagged", "implicit"), default="lagged",
+                   help="phi_e in the diffusion step: from the previous step (thesis) or solved with it")
+    s.add_argument("--reaction", choices=("sdirk2", "backward_euler", "heun", "lsoda"), default="sdirk2")
+    s.add_argument("--dt-record", type=float, default=0.1, help="ms between recorded V, phi_e (default 0.1)")
+    s.add_argument("--save", default=None, metavar="NPZ")
+    s.add_argument("--plot", default=None, metavar="PNG")
+    _source(s)
+    s.set_defaults(func=_cmd_simulate_fibre)
 
     s = sub.add_parser("check", help="run the whole pipeline on every CellML file under the folders")
     s.add_argument("paths", nargs="+", metavar="DIR")

@@ -1,0 +1,178 @@
+"""Fibre benchmark: the batched implicit reaction step against per-node LSODA and explicit Heun.
+
+    python3 benchmarks/fibre.py            # 32 mm at 0.0625 mm (513 nodes), 30 ms: a few minutes
+    python3 benchmarks/fibre.py --quick    # 8 ms (the AP is measured over a shorter stretch)
+    python3 benchmarks/fibre.py --work-precision   # also CV error against cost, several splittings and dt
+
+One core (the script pins itself to CPU 0 where it can).  Every path uses the
+same fibre: the thesis' tissue parameters, Godunov splitting at dt = 0.01 ms,
+implicit-Euler diffusion, lagged phi_e.  Only the reaction step differs:
+
+* implicit: SDIRK2 on all nodes in one C call per step (the default);
+  also shown with Strang splitting, Crank-Nicolson and the implicit phi_e
+  coupling (second order in time; not part of the ratios);
+* (a) per-node LSODA: SciPy's odeint on the compiled kernels, node by node,
+  restarted every splitting step (what the thesis did; rtol 1e-6, atol 1e-8);
+* (b) explicit Heun on the batch RHS, in C, at the largest stable sub-step
+  (found here by trying 10, 20, 30, ... sub-steps per 0.01 ms on the first
+  4 ms, which contain the stimulus and the upstroke).
+
+Printed: wall and CPU time, time per node per simulated ms, the split into
+reaction / diffusion / phi_e, the CV of each path (so the ratios are at equal
+CV accuracy), the speed ratios, and the implicit path's cost against its own
+kernel calls (cells x calls x per-cell kernel time, measured here at the
+block size the stepper uses).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core: no idle BLAS threads spinning in the CPU time
+import time
+import timeit
+
+import numpy as np
+
+from myoforge.runtime import Kernel
+from myoforge.runtime.errors import IntegrationError
+from myoforge.runtime.fibre import simulate_fibre
+
+MODEL = "shorten_fast"
+
+
+def pin_one_core():
+    try:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+def run(duration, dt=0.01, **opts):
+    r = simulate_fibre(MODEL, duration, length=32.0, dx=0.0625, dt=dt, dt_record=0.5, **opts)
+    try:
+        cv = r.conduction_velocity(4.0, min(4.0 + 1.6 * (duration - 4.0), 28.0))
+    except ValueError:
+        cv = float("nan")
+    return r, cv
+
+
+def kernel_times(block):
+    """Per-cell seconds of rhs, jac, factor and solve at ``block`` cells per call."""
+    k = Kernel(MODEL)
+    mod = k.module
+    n = block
+    Y = np.ascontiguousarray(np.repeat(k.initial_state()[:, None], n, 1))
+    P = np.ascontiguousarray(np.repeat(k.parameters()[:, None], n, 1))
+    U = np.zeros((mod.N_INPUTS, n))
+    f = np.empty_like(Y)
+    jv = mod.jacobian_batch(0.0, Y, P, U)
+    lu = np.empty((mod.LU_NNZ, n))
+    g = np.full(n, 0.003)
+    out = {}
+    for name, fn in [("rhs", lambda: mod.rhs_batch(0.0, Y, P, U, out=f)),
+                     ("jac", lambda: mod.jacobian_batch(0.0, Y, P, U, out=jv)),
+                     ("factor", lambda: mod.lu_factor_batch(g, jv, out=lu)),
+                     ("solve", lambda: mod.lu_solve_batch(lu, f))]:
+        # many calls in a loop: the Python call overhead (~0.3 us) is small against 64 cells
+        num = 2000
+        out[name] = min(timeit.repeat(fn, number=num, repeat=5)) / num / n
+    return out
+
+
+def work_precision(duration):
+    """CV error against the dt-converged CV (Strang + Crank-Nicolson + implicit coupling at dt = 0.0025 ms) vs cost."""
+    ref_r, ref = run(duration, reaction="sdirk2", splitting="strang", theta=0.5, coupling="implicit", dt=0.0025)
+    print()
+    print(f"work-precision: reference CV {ref:.5f} m/s (SDIRK2, Strang, Crank-Nicolson, implicit coupling, "
+          f"dt = 0.0025 ms; {ref_r.stats['cpu_seconds']:.1f} s)")
+    print("| path | dt ms | CPU s | CV m/s | CV error % |")
+    print("|---|---|---|---|---|")
+    cases = [("implicit, Godunov", dict(reaction="sdirk2"), (0.01, 0.005)),
+             ("implicit, Strang + CN + implicit coupling", dict(reaction="sdirk2", splitting="strang", theta=0.5,
+                                                                coupling="implicit"), (0.05, 0.025, 0.01)),
+             ("Heun (30 sub-steps per 0.01 ms), Godunov", dict(reaction="heun"), (0.01,)),
+             ("Heun (30 sub-steps per 0.01 ms), Strang + CN + implicit coupling",
+              dict(reaction="heun", splitting="strang", theta=0.5, coupling="implicit"), (0.01,))]
+    for name, opts, dts in cases:
+        for dt in dts:
+            o = dict(opts)
+            if o["reaction"] == "heun":
+                o["reaction_substeps"] = max(int(round(30 * dt / 0.01)), 1)  # a merged Strang call spans dt too
+            r, cv = run(duration, dt=dt, **o)
+            print(f"| {name} | {dt} | {r.stats['cpu_seconds']:.2f} | {cv:.5f} | {abs(cv - ref) / ref * 100:.3f} |",
+                  flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="8 ms instead of 30")
+    ap.add_argument("--work-precision", action="store_true",
+                    help="also: CV error against a dt-converged reference vs CPU time, for several splittings and dt")
+    args = ap.parse_args()
+    pinned = pin_one_core()
+    duration = 8.0 if args.quick else 30.0
+    nodes = 513
+    print(f"fast fibre, 32 mm at 0.0625 mm ({nodes} nodes), {duration} ms, Godunov dt = 0.01 ms; "
+          f"{'pinned to one core' if pinned else 'not pinned'}")
+
+    rows = []
+    r_imp, cv_imp = run(duration, reaction="sdirk2")
+    rows.append(("implicit batch (SDIRK2, C)", r_imp, cv_imp))
+    r_str, cv_str = run(duration, reaction="sdirk2", splitting="strang", theta=0.5, coupling="implicit")
+    rows.append(("implicit batch, Strang + Crank-Nicolson (2nd order)", r_str, cv_str))
+
+    # (b) the largest stable Heun sub-step
+    nsub = None
+    for trial in range(10, 201, 10):
+        try:
+            run(4.0, reaction="heun", reaction_substeps=trial)
+            nsub = trial
+            break
+        except IntegrationError:
+            continue
+    if nsub is None:
+        raise SystemExit("Heun was unstable up to 200 sub-steps per 0.01 ms")
+    r_heun, cv_heun = run(duration, reaction="heun", reaction_substeps=nsub)
+    rows.append((f"(b) explicit Heun (C), h = {0.01 / nsub:.2e} ms", r_heun, cv_heun))
+
+    r_lsoda, cv_lsoda = run(duration, reaction="lsoda", lsoda_tol=(1e-6, 1e-8))
+    rows.append(("(a) per-node LSODA (SciPy)", r_lsoda, cv_lsoda))
+
+    print()
+    print("| path | wall s | CPU s | us per node per ms | reaction s | diffusion s | phi_e s | CV m/s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, r, cv in rows:
+        s = r.stats
+        per = s["cpu_seconds"] / nodes / duration * 1e6
+        print(f"| {name} | {s['wall_seconds']:.2f} | {s['cpu_seconds']:.2f} | {per:.2f} | {s['reaction']:.2f} | "
+              f"{s['diffusion']:.3f} | {s['extracellular']:.3f} | {cv:.4f} |")
+    base = r_imp.stats["cpu_seconds"]
+    print()
+    print(f"speed-up of the implicit batch path: {r_lsoda.stats['cpu_seconds'] / base:.1f}x against (a) per-node LSODA, "
+          f"{r_heun.stats['cpu_seconds'] / base:.1f}x against (b) Heun at its largest stable step")
+    print(f"CV differences: (a) {abs(cv_lsoda - cv_imp) / cv_lsoda * 100:.3f} %, (b) {abs(cv_heun - cv_imp) / cv_heun * 100:.3f} %")
+
+    if args.work_precision:
+        work_precision(duration)
+
+    s = r_imp.stats
+    # the cheapest per-cell time of each kernel over block sizes (so the ratio below is not flattered
+    # by Python call overhead in the measurement)
+    per_size = [kernel_times(b) for b in (16, 64, 128)]
+    kt = {name: min(t[name] for t in per_size) for name in per_size[0]}
+    cost = (s["reaction_rhs_cells"] * kt["rhs"] + s["reaction_jacobian_cells"] * kt["jac"]
+            + s["reaction_factor_cells"] * kt["factor"] + s["reaction_solve_cells"] * kt["solve"])
+    steps = s["steps"]
+    print()
+    print("per-cell kernel times (best of 16, 64, 128 cells per call): " + ", ".join(f"{k} {v * 1e6:.3f} us" for k, v in kt.items()))
+    print(f"implicit path: {s['reaction_newton_iterations']} block Newton iterations, "
+          f"{s['reaction_rhs_cells'] / (nodes * steps):.2f} RHS and {s['reaction_jacobian_cells'] / (nodes * steps):.2f} "
+          f"Jacobian evaluations per node per step, {s['reaction_halvings']} halved block steps")
+    print(f"kernel calls would cost {cost:.2f} s; the reaction step took {s['reaction']:.2f} s: "
+          f"{s['reaction'] / cost:.2f}x its own kernel calls")
+
+
+if __name__ == "__main__":
+    main()

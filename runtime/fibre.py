@@ -1,0 +1,612 @@
+"""One skeletal-muscle fibre: the 1D bidomain on linear finite elements, with operator splitting.
+
+Model (thesis 3.1.2, eqs. 3.14 and 3.20, in 1D along the fibre, sealed ends)::
+
+    d/dx(sigma_i dV/dx) + d/dx(sigma_i dphi_e/dx) = Am (Cm dV/dt + I_ion) - i_s       (intracellular)
+    d/dx((sigma_i + sigma_e) dphi_e/dx) = -d/dx(sigma_i dV/dx) + i_e                 (current conservation)
+
+with V the transmembrane and phi_e the extracellular potential, ``i_s`` an
+intracellular stimulus (per volume) and ``i_e`` the thesis' I_s1 of eq. 3.19.
+
+Discretisation (derived here; the thesis' eqs. 3.90, 3.91, 3.97 and 3.98
+carry sign errors in the extracted text).  With hat functions phi_M on a
+uniform grid of spacing h, no-flux ends, and
+
+    M = int Am Cm phi_M phi_N,   K = int sigma_i phi_M' phi_N',   L = int (sigma_i + sigma_e) phi_M' phi_N'
+
+(K and L positive semi-definite), Galerkin gives
+
+    M dV/dt + K V = -K phi_e - (M/Cm)(I_ion - I_s)          (I_s = i_s/Am, per membrane area)
+    L phi_e = -K V - M i_e/(Am Cm)
+
+Each time step of size dt then has three parts (thesis 3.2.3):
+
+1. reaction: every node's cell model over dt (stimulus included),
+   V_hat = V^n + int -(I_ion - I_s)/Cm dt;
+2. diffusion (theta = 1 implicit Euler, 1/2 Crank-Nicolson):
+   (M + theta dt K) V^{n+1} = (M - (1 - theta) dt K) V_hat - dt K phi_e^n;
+3. extracellular: L phi_e^{n+1} = -K V^{n+1} - M i_e/(Am Cm), gauged to zero mean.
+
+``coupling="lagged"`` is the thesis' scheme above (phi_e from the previous
+step in step 2).  In 1D with constant conductivities and sealed ends, step 3
+gives exactly phi_e = -sigma_i/(sigma_i + sigma_e) V + const, so the bidomain
+reduces to a monodomain with sigma_i sigma_e/(sigma_i + sigma_e);
+``coupling="implicit"`` uses that in step 2 (the coupled system solved
+exactly), which removes the splitting error of the lag.
+
+Splitting: ``"godunov"`` (reaction dt, diffusion dt; first order, as the
+thesis) or ``"strang"`` (reaction dt/2, diffusion dt, reaction dt/2; second
+order with Crank-Nicolson).
+
+Units, in one place.  Cell models: V [mV], t [ms], currents [uA/cm^2],
+C_m [uF/cm^2].  Tissue: x [mm], sigma [mS/mm], Am [1/mm], Cm [uF/mm^2],
+stimulus [uA/mm^3].  Then mS/mm * mV/mm^2 = uA/mm^3 = (1/mm)(uF/mm^2)(mV/ms),
+so the tissue equation is consistent in these units, and the two conversions
+are :data:`UA_PER_CM2_PER_UA_PER_MM2` (I [uA/cm^2] = 100 * I [uA/mm^2]) and
+Cm [uF/mm^2] = C_m [uF/cm^2] / 100.  The stimulus reaches the cell model as
+its current input I_s = 100 * i_s / Am [uA/cm^2].  The cell model's C_m and
+the tissue's Cm are the same number (it is taken from the model, so they
+cannot disagree): the thesis' 0.01 uF/mm^2 (fast) and 0.0058 uF/mm^2 (slow)
+are the models' 1 and 0.58 uF/cm^2.
+"""
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import lapack, solve_banded
+
+from .errors import IntegrationError
+from .kernels import Kernel
+
+UA_PER_CM2_PER_UA_PER_MM2 = 100.0
+UF_PER_CM2_PER_UF_PER_MM2 = 100.0
+
+SPLITTINGS = ("godunov", "strang")
+COUPLINGS = ("lagged", "implicit")
+REACTIONS = ("sdirk2", "backward_euler", "heun", "lsoda")
+SOLVERS = ("lapack", "banded")
+
+# Names of the membrane potential, stimulus input and capacitance in bundled models.
+_CELL_ROLES = {
+    "shorten_fast": ("wal_environment/vS", "wal_environment/I_HH", "wal_environment/C_m", ("razumova/A_1", "razumova/A_2")),
+    "shorten_slow": ("wal_environment/vS", "wal_environment/I_HH", "wal_environment/C_m", ("razumova/A_1", "razumova/A_2")),
+}
+
+
+@dataclass
+class CellRoles:
+    """Which variables of a cell model the fibre couples to."""
+
+    voltage: str            # state: membrane potential [mV]
+    stimulus: str           # input: stimulus current density [uA/cm^2], positive depolarises
+    capacitance: str | None  # parameter: C_m [uF/cm^2]; None -> ``capacitance_value``
+    recorded: tuple = ()    # states recorded every ``dt_murf`` (e.g. A_1, A_2)
+    capacitance_value: float = 1.0
+
+    @classmethod
+    def for_kernel(cls, kernel: Kernel) -> "CellRoles":
+        roles = _CELL_ROLES.get(kernel.name) or _CELL_ROLES.get(getattr(kernel.module, "__name__", "").rsplit(".", 1)[-1])
+        if roles is None:
+            v = [n for n in kernel.state_names if n.endswith("/vS") or n.endswith("/V")]
+            s = [n for n in kernel.input_names]
+            if len(v) != 1 or len(s) != 1:
+                raise ValueError(
+                    f"{kernel.name}: cannot tell which state is the membrane potential and which input the "
+                    f"stimulus; pass roles=CellRoles(voltage=..., stimulus=..., capacitance=...) "
+                    f"(states: {', '.join(kernel.state_names[:8])}...; inputs: {', '.join(kernel.input_names) or 'none'})")
+            cm = [n for n in kernel.parameter_names if n.rsplit("/", 1)[-1] in ("C_m", "Cm")]
+            roles = (v[0], s[0], cm[0] if cm else None, tuple(n for n in kernel.state_names if n.rsplit("/", 1)[-1] in ("A_1", "A_2")))
+        return cls(*roles)
+
+    def check(self, kernel: Kernel):
+        kernel.state_index(self.voltage)
+        kernel.input_index(self.stimulus)
+        if self.capacitance is not None:
+            kernel.parameter_index(self.capacitance)
+        for n in self.recorded:
+            kernel.state_index(n)
+        expected = {self.voltage: "millivolt", self.stimulus: "microA_per_cm2", kernel.voi_name: "millisecond"}
+        if self.capacitance is not None:
+            expected[self.capacitance] = "microF_per_cm2"
+        wrong = [f"{n} is in {kernel.units.get(n)!r}, expected {u!r}" for n, u in expected.items()
+                 if kernel.units.get(n) != u]
+        if wrong:
+            raise ValueError(f"{kernel.name}: the fibre's unit conversions assume mV, ms, uA/cm^2 and uF/cm^2: "
+                             + "; ".join(wrong))
+
+
+@dataclass
+class FibreParameters:
+    """Tissue parameters (thesis 3.2.3), in mm, ms, mS, uA, uF."""
+
+    length: float = 32.0           # mm
+    dx: float = 0.0625             # mm, grid spacing
+    Am: float = 50.0               # 1/mm, surface-to-volume ratio
+    sigma_i: float = 0.893         # mS/mm
+    sigma_e: float = 0.67          # mS/mm
+    stimulus_current: float = 8000.0  # uA/mm^3, at the stimulated node
+    stimulus_duration: float = 0.1    # ms (the thesis does not state it)
+    stimulus_node: str | int = "end"  # "end" (node 0), "centre" (the neuromuscular junction) or an index
+
+    def n_nodes(self) -> int:
+        n = self.length / self.dx
+        if abs(n - round(n)) > 1e-9 * max(n, 1.0):
+            raise ValueError(f"the grid spacing {self.dx} mm does not divide the length {self.length} mm")
+        return int(round(n)) + 1
+
+    def stimulus_index(self) -> int:
+        n = self.n_nodes()
+        if self.stimulus_node == "end":
+            return 0
+        if self.stimulus_node in ("centre", "center"):
+            return (n - 1) // 2
+        i = int(self.stimulus_node)
+        if not 0 <= i < n:
+            raise ValueError(f"stimulus node {i} is outside the grid of {n} nodes")
+        return i
+
+
+def tridiagonal_matrices(n: int, h: float, coefficient: float, kind: str, lumped: bool = False):
+    """(diagonal, off-diagonal) of the 1D linear-element matrix: ``kind`` "mass" int c phi phi or "stiffness" int c phi' phi'."""
+    d = np.empty(n)
+    if kind == "mass":
+        if lumped:
+            d[:] = coefficient * h
+            d[0] = d[-1] = coefficient * h / 2
+            return d, np.zeros(n - 1)
+        d[:] = coefficient * 2 * h / 3
+        d[0] = d[-1] = coefficient * h / 3
+        return d, np.full(n - 1, coefficient * h / 6)
+    if kind == "stiffness":
+        d[:] = 2 * coefficient / h
+        d[0] = d[-1] = coefficient / h
+        return d, np.full(n - 1, -coefficient / h)
+    raise ValueError(kind)
+
+
+def tridiag_matvec(d, e, x, out=None):
+    """y = A x for the symmetric tridiagonal A = (d, e)."""
+    y = np.multiply(d, x, out=out)
+    y[:-1] += e * x[1:]
+    y[1:] += e * x[:-1]
+    return y
+
+
+class _SPDTridiagonal:
+    """A factorised symmetric positive definite tridiagonal matrix (LAPACK pttrf/pttrs, or solve_banded)."""
+
+    def __init__(self, d, e, solver="lapack"):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        self.solver = solver
+        if solver == "lapack":
+            self.df, self.ef, info = lapack.dpttrf(d, e)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"tridiagonal matrix is not positive definite (pttrf info {info})")
+        else:
+            ab = np.zeros((3, len(d)))
+            ab[0, 1:] = e
+            ab[1] = d
+            ab[2, :-1] = e
+            self.ab = ab
+
+    def solve(self, b):
+        if self.solver == "lapack":
+            x, info = lapack.dpttrs(self.df, self.ef, b)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"pttrs info {info}")
+            return x
+        return solve_banded((1, 1), self.ab, b)
+
+
+@dataclass
+class FibreResult:
+    """Everything a fibre run records.  Times in ms, positions in mm, potentials in mV."""
+
+    model: str
+    x: np.ndarray                  # node positions
+    t: np.ndarray                  # record times
+    V: np.ndarray                  # (len(t), nodes)
+    phi_e: np.ndarray              # (len(t), nodes)
+    t_murf: np.ndarray             # times of the MURF record (every dt_murf)
+    murf: dict                     # state name -> (len(t_murf), nodes), e.g. A_1, A_2
+    activation_time: np.ndarray    # per node: time of max dV/dt in its first AP (NaN if none)
+    peak_V: np.ndarray             # per node: max V over the run
+    probes: dict                   # node index -> (t_step, V) at every step
+    stimulus_node: int
+    stimulus_times: np.ndarray
+    settings: dict
+    stats: dict = field(default_factory=dict)
+
+    def propagated_peak(self, exclude_mm: float = 2.0) -> float:
+        """Median over nodes farther than ``exclude_mm`` from the stimulus of each node's peak V (the stimulated node itself overshoots)."""
+        far = np.abs(self.x - self.x[self.stimulus_node]) > exclude_mm
+        return float(np.median(self.peak_V[far])) if far.any() else float("nan")
+
+    def node(self, position_mm: float) -> int:
+        return int(np.argmin(np.abs(self.x - position_mm)))
+
+    def conduction_velocity(self, x1: float | None = None, x2: float | None = None) -> float:
+        """CV [m/s = mm/ms] from the activation times at two positions (default: 1/4 and 3/4 of the way from the stimulus to the far end)."""
+        s = self.x[self.stimulus_node]
+        far = self.x[-1] if self.x[-1] - s >= s - self.x[0] else self.x[0]
+        if x1 is None:
+            x1 = s + 0.25 * (far - s)
+        if x2 is None:
+            x2 = s + 0.75 * (far - s)
+        i, j = self.node(x1), self.node(x2)
+        dt = self.activation_time[j] - self.activation_time[i]
+        if not np.isfinite(dt) or dt == 0:
+            raise ValueError(f"no propagated activation between x = {self.x[i]} and {self.x[j]} mm")
+        return abs(self.x[j] - self.x[i]) / abs(dt)
+
+    def conduction_velocity_thesis(self, distance: float = 25.0) -> float:
+        """Thesis eq. 4.3: distance from the stimulus over the time of maximum rise there (measured from the first stimulus)."""
+        i = self.node(self.x[self.stimulus_node] + distance)
+        t = self.activation_time[i] - (self.stimulus_times[0] if len(self.stimulus_times) else 0.0)
+        return abs(self.x[i] - self.x[self.stimulus_node]) / t
+
+    def save(self, path):
+        """NPZ with every array (murf states as ``murf:<name>``) and the settings as JSON."""
+        import json
+
+        arrays = {"x": self.x, "t": self.t, "V": self.V, "phi_e": self.phi_e, "t_murf": self.t_murf,
+                  "activation_time": self.activation_time, "peak_V": self.peak_V,
+                  "stimulus_times": self.stimulus_times}
+        for name, a in self.murf.items():
+            arrays[f"murf:{name}"] = a
+        for i, (tp, vp) in self.probes.items():
+            arrays[f"probe:{i}:t"] = tp
+            arrays[f"probe:{i}:V"] = vp
+        meta = {"model": self.model, "stimulus_node": self.stimulus_node, "settings": self.settings,
+                "stats": self.stats}
+        np.savez_compressed(path, meta=np.array(json.dumps(meta, default=float)), **arrays)
+
+
+class Fibre:
+    """A fibre of ``kernel`` cells (bundled name, module or :class:`Kernel`) on a uniform 1D grid.
+
+    ``reaction`` is how each node's cell ODEs are advanced over a splitting step:
+    ``"sdirk2"`` (default; batched 2-stage L-stable SDIRK with Newton on the
+    generated sparse LU of I - gamma h J, all nodes in one C call),
+    ``"backward_euler"`` (the same machinery, first order), ``"heun"``
+    (explicit, ``reaction_substeps`` per step) or ``"lsoda"`` (SciPy's
+    LSODA per node on the compiled kernels, as the thesis; slow, for
+    reference).  ``reaction_substeps`` splits each reaction step further.
+    """
+
+    def __init__(self, kernel, params: FibreParameters | None = None, *, dt: float = 0.01,
+                 splitting: str = "godunov", theta: float = 1.0, coupling: str = "lagged",
+                 reaction: str = "sdirk2", reaction_substeps: int = 1, lumped_mass: bool = False,
+                 solver: str = "lapack", roles: CellRoles | None = None, cell_parameters=None,
+                 newton_rtol: float = 1e-5, lsoda_tol: tuple = (1e-8, 1e-10), block: int = 16,
+                 max_jac_age: int = 5):
+        self.kernel = kernel if isinstance(kernel, Kernel) else Kernel(kernel)
+        self.params = params or FibreParameters()
+        if splitting not in SPLITTINGS:
+            raise ValueError(f"splitting must be one of {SPLITTINGS}, got {splitting!r}")
+        if coupling not in COUPLINGS:
+            raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
+        if reaction not in REACTIONS:
+            raise ValueError(f"reaction must be one of {REACTIONS}, got {reaction!r}")
+        if not 0.5 <= theta <= 1.0:
+            raise ValueError(f"theta must be in [0.5, 1] (1: implicit Euler, 0.5: Crank-Nicolson), got {theta}")
+        if dt <= 0 or reaction_substeps < 1:
+            raise ValueError("dt must be positive and reaction_substeps >= 1")
+        self.dt, self.splitting, self.theta, self.coupling = dt, splitting, theta, coupling
+        self.reaction, self.reaction_substeps, self.solver = reaction, reaction_substeps, solver
+        self.roles = roles or CellRoles.for_kernel(self.kernel)
+        self.roles.check(self.kernel)
+        k = self.kernel
+        self.n = self.params.n_nodes()
+        self.x = np.linspace(0.0, self.params.length, self.n)
+        p = k.parameters(cell_parameters) if not isinstance(cell_parameters, np.ndarray) else cell_parameters.copy()
+        self.cell_parameters = p
+        if self.roles.capacitance is not None:
+            C_m = float(p[k.parameter_index(self.roles.capacitance)])
+        else:
+            C_m = self.roles.capacitance_value
+        self.Cm = C_m / UF_PER_CM2_PER_UF_PER_MM2  # uF/mm^2
+        pr = self.params
+        h = pr.dx
+        self.M = tridiagonal_matrices(self.n, h, pr.Am * self.Cm, "mass", lumped_mass)
+        self.K = tridiagonal_matrices(self.n, h, pr.sigma_i, "stiffness")
+        self.L = tridiagonal_matrices(self.n, h, pr.sigma_i + pr.sigma_e, "stiffness")
+        self.M0 = tridiagonal_matrices(self.n, h, 1.0, "mass", lumped_mass)  # int phi phi
+        sig_eff = pr.sigma_i * pr.sigma_e / (pr.sigma_i + pr.sigma_e)
+        self.K_diff = self.K if coupling == "lagged" else tridiagonal_matrices(self.n, h, sig_eff, "stiffness")
+        self._newton_rtol = newton_rtol
+        self._lsoda_tol = lsoda_tol
+        self._block = block
+        self._max_jac_age = max_jac_age
+        self._factorise()
+        self.iv = k.state_index(self.roles.voltage)
+        self.iu = k.input_index(self.roles.stimulus)
+        self.stim_node = pr.stimulus_index()
+
+    # -- linear algebra -----------------------------------------------------
+    def _factorise(self):
+        th, dt = self.theta, self.dt
+        (md, me), (kd, ke) = self.M, self.K_diff
+        self._A = _SPDTridiagonal(md + th * dt * kd, me + th * dt * ke, self.solver)
+        (ld, le) = self.L
+        # phi_e gauge: pin node 0, then shift to zero mean (L is singular with no-flux ends)
+        self._Lr = _SPDTridiagonal(ld[1:].copy(), le[1:].copy(), self.solver)
+
+    def diffusion_step(self, V_hat, phi_e, dt=None):
+        """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n."""
+        if dt is not None and dt != self.dt:
+            raise ValueError("the diffusion matrix is factorised for the fibre's dt")
+        th, dt = self.theta, self.dt
+        (md, me), (kd, ke) = self.M, self.K_diff
+        b = tridiag_matvec(md, me, V_hat)
+        if th < 1.0:
+            b -= (1.0 - th) * dt * tridiag_matvec(kd, ke, V_hat)
+        if self.coupling == "lagged":
+            b -= dt * tridiag_matvec(*self.K, phi_e)
+        return self._A.solve(b)
+
+    def extracellular_solve(self, V, i_e=None):
+        """Step 3: phi_e from V (and nodal values of i_e [uA/mm^3], the I_s1 of eq. 3.19), zero mean."""
+        b = -tridiag_matvec(*self.K, V)
+        if i_e is not None:
+            b -= tridiag_matvec(*self.M0, i_e)
+        phi = np.zeros(self.n)
+        phi[1:] = self._Lr.solve(b[1:])
+        w = tridiag_matvec(*self.M0, np.ones(self.n))
+        return phi - np.dot(w, phi) / w.sum()
+
+    # -- reaction -----------------------------------------------------------
+    def _make_stepper(self):
+        if self.reaction == "lsoda":
+            return None
+        from ._batch import BatchStepper
+
+        y_init = self.kernel.initial_state()
+        atol = self._newton_rtol * np.maximum(np.abs(y_init), 1e-6)
+        method = "heun" if self.reaction == "heun" else self.reaction
+        return BatchStepper(self.kernel.module, method, block=self._block, rtol=self._newton_rtol, atol=atol,
+                            max_jac_age=self._max_jac_age)
+
+    def _react(self, stepper, t, h, Y, P, U):
+        if self.reaction == "lsoda":
+            return self._react_lsoda(t, h, Y, P, U)
+        fail = stepper.advance(t, h, Y, P, U, nsub=self.reaction_substeps)
+        if fail is not None:
+            t_fail, cell = fail
+            raise IntegrationError(
+                f"{self.kernel.name}: the {self.reaction} reaction step failed at t = {t_fail:.6g} ms, node {cell} "
+                f"(x = {self.x[cell] if 0 <= cell < self.n else float('nan'):.4g} mm); try a smaller dt or more "
+                f"reaction_substeps")
+
+    def _react_lsoda(self, t, h, Y, P, U):
+        from scipy.integrate import odeint
+
+        mod = self.kernel.module
+        rtol, atol = self._lsoda_tol
+        p = np.ascontiguousarray(P[:, 0])
+        for c in range(self.n):
+            u = np.ascontiguousarray(U[:, c])
+            y0 = np.ascontiguousarray(Y[:, c])
+            sol, info = odeint(lambda yy, tt: mod.rhs(tt, yy, p, u), y0, [t, t + h],
+                               Dfun=lambda yy, tt: mod.jacobian(tt, yy, p, u), rtol=rtol, atol=atol,
+                               full_output=True, mxstep=100000)
+            if info["message"] != "Integration successful." or not np.all(np.isfinite(sol[-1])):
+                raise IntegrationError(f"{self.kernel.name}: LSODA failed at node {c}, t = {t} ms: {info['message']}")
+            Y[:, c] = sol[-1]
+
+    # -- driver -------------------------------------------------------------
+    def run(self, duration: float, *, firing_times=(0.0,), dt_record: float = 0.1, dt_murf: float = 1.0,
+            probes=(), y0=None, activation_threshold: float = -20.0, progress: bool = False) -> FibreResult:
+        """Simulate ``duration`` ms; the stimulated node gets a pulse at each of ``firing_times``."""
+        k, pr, dt = self.kernel, self.params, self.dt
+        n_steps = int(round(duration / dt))
+        if abs(n_steps * dt - duration) > 1e-9 * max(duration, 1.0) or n_steps < 1:
+            raise ValueError(f"dt = {dt} ms must divide the duration {duration} ms")
+        every = int(round(dt_record / dt))
+        every_murf = int(round(dt_murf / dt))
+        if every < 1 or abs(every * dt - dt_record) > 1e-9 or every_murf < 1 or abs(every_murf * dt - dt_murf) > 1e-9:
+            raise ValueError(f"dt_record ({dt_record}) and dt_murf ({dt_murf}) must be multiples of dt ({dt})")
+        firing = np.sort(np.asarray(firing_times, dtype=float))
+        ns, n = k.n_states, self.n
+        y_start = k.initial_state() if y0 is None else np.asarray(y0, dtype=float)
+        if y_start.shape not in ((ns,), (ns, n)):
+            raise ValueError(f"y0 must have shape ({ns},) or ({ns}, {n}), got {y_start.shape}")
+        Y = np.ascontiguousarray(np.broadcast_to(y_start.T, (n, ns)).T, dtype=float).copy()
+        P = np.ascontiguousarray(np.repeat(self.cell_parameters[:, None], n, axis=1))
+        U = np.zeros((k.module.N_INPUTS, n))
+        I_s = UA_PER_CM2_PER_UA_PER_MM2 * pr.stimulus_current / pr.Am  # uA/cm^2 at the stimulated node
+        stepper = self._make_stepper()
+
+        V = Y[self.iv].copy()
+        phi = self.extracellular_solve(V)
+        rec_t, rec_V, rec_phi = [0.0], [V.copy()], [phi.copy()]
+        murf_idx = [k.state_index(s) for s in self.roles.recorded]
+        murf_t = [0.0]
+        murf = [Y[murf_idx].copy()]
+        probes = list(probes)
+        probe_t = [0.0]
+        probe_V = [V[probes].copy()]
+        # activation: max dV/dt in each node's first AP (until V falls back below the threshold)
+        best_rate = np.full(n, -np.inf)
+        best_k = np.full(n, -1)
+        rates = np.zeros((3, n))  # rate of steps k-1, k, k+1 around the best (for a parabolic fit)
+        prev_rate = np.zeros(n)
+        above = V > activation_threshold
+        done = np.zeros(n, bool)
+        peak = V.copy()
+        timing = {"reaction": 0.0, "diffusion": 0.0, "extracellular": 0.0}
+        import sys
+
+        progress = progress and sys.stderr.isatty()
+        clock = _time.perf_counter
+        t_start, cpu_start = clock(), _time.process_time()
+
+        def stim_on(tm):
+            j = np.searchsorted(firing, tm, side="right") - 1
+            return j >= 0 and tm < firing[j] + pr.stimulus_duration
+
+        strang = self.splitting == "strang"
+        half_done = False  # Strang: this step's leading half-reaction was merged into the last step's trailing one
+        V_old = Y[self.iv].copy()
+        for step in range(n_steps):
+            t = step * dt
+            end = step + 1
+            sync = (end % every == 0 or end % every_murf == 0 or end == n_steps or bool(probes))
+            c0 = clock()
+            if not strang:
+                U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * dt) else 0.0
+                self._react(stepper, t, dt, Y, P, U)
+            elif not half_done:
+                U[self.iu, self.stim_node] = I_s if stim_on(t + 0.25 * dt) else 0.0
+                self._react(stepper, t, 0.5 * dt, Y, P, U)
+            c1 = clock()
+            timing["reaction"] += c1 - c0
+            Y[self.iv] = self.diffusion_step(Y[self.iv], phi)
+            c2 = clock()
+            timing["diffusion"] += c2 - c1
+            # the sample for activation times: after the diffusion (Godunov: the end of the step;
+            # Strang: half a reaction step short of it, i.e. at about t + dt/2 for the reaction)
+            Vd = Y[self.iv].copy()
+            phi = self.extracellular_solve(Vd)
+            timing["extracellular"] += clock() - c2
+            if strang:
+                c0 = clock()
+                on_now = stim_on(t + 0.75 * dt)
+                merge = not sync and on_now == stim_on(t + 1.25 * dt)
+                U[self.iu, self.stim_node] = I_s if on_now else 0.0
+                # trailing half of this step, and (merged) the leading half of the next: one call
+                self._react(stepper, t + 0.5 * dt, dt if merge else 0.5 * dt, Y, P, U)
+                half_done = merge
+                timing["reaction"] += clock() - c0
+            if not np.all(np.isfinite(Vd)):
+                bad = int(np.argmax(~np.isfinite(Vd)))
+                raise IntegrationError(f"{k.name}: V became non-finite at t = {t + dt:.6g} ms, node {bad}")
+            # activation bookkeeping
+            rate = (Vd - V_old) / dt
+            V_old = Vd
+            live = ~done
+            better = live & (rate > best_rate)
+            best_rate[better] = rate[better]
+            best_k[better] = step
+            rates[0, better] = prev_rate[better]
+            rates[1, better] = rate[better]
+            just_after = live & (best_k == step - 1)
+            rates[2, just_after] = rate[just_after]
+            now_above = Vd > activation_threshold
+            done |= above & ~now_above
+            above = now_above
+            prev_rate = rate
+            np.maximum(peak, Vd, out=peak)
+            if sync:
+                Vn = Y[self.iv]
+                phi_n = self.extracellular_solve(Vn) if strang else phi
+                if end % every == 0:
+                    rec_t.append(end * dt)
+                    rec_V.append(Vn.copy())
+                    rec_phi.append(phi_n.copy())
+                if end % every_murf == 0:
+                    murf_t.append(end * dt)
+                    murf.append(Y[murf_idx].copy())
+                if probes:
+                    probe_t.append(end * dt)
+                    probe_V.append(Vn[probes].copy())
+            if progress and (step + 1) % max(n_steps // 50, 1) == 0:
+                print(f"\r{k.name} fibre: t = {(step + 1) * dt:.2f} / {duration} ms", end="", file=sys.stderr, flush=True)
+        if progress:
+            print(file=sys.stderr)
+        # activation time: parabola through the rates at t_{k-1/2}, t_{k+1/2}, t_{k+3/2}
+        act = np.full(n, np.nan)
+        found = best_k >= 0
+        r0, r1, r2 = rates
+        denom = r0 - 2 * r1 + r2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = np.where(np.abs(denom) > 0, 0.5 * (r0 - r2) / denom, 0.0)
+        shift = np.clip(shift, -0.5, 0.5)
+        has_nbrs = found & (best_k >= 1) & (best_k < n_steps - 1)
+        shift = np.where(has_nbrs, shift, 0.0)
+        # sample k is at t_k = (k + 1) dt (Godunov) or about (k + 1/2) dt (Strang); rate k between samples k-1 and k
+        lag = 0.5 if strang else 0.0
+        act[found] = ((best_k[found] + 0.5 - lag) + shift[found]) * dt
+        # nodes whose "max rate" never became an AP are not activated
+        act[peak < activation_threshold] = np.nan
+        stats = dict(timing)
+        stats["wall_seconds"] = clock() - t_start
+        stats["cpu_seconds"] = _time.process_time() - cpu_start
+        stats["steps"] = n_steps
+        if stepper is not None:
+            stats.update({f"reaction_{key}": v for key, v in stepper.stats.items()})
+        settings = {"dt": dt, "splitting": self.splitting, "theta": self.theta, "coupling": self.coupling,
+                    "reaction": self.reaction, "reaction_substeps": self.reaction_substeps,
+                    "length": pr.length, "dx": pr.dx, "Am": pr.Am, "Cm_uF_per_mm2": self.Cm,
+                    "sigma_i": pr.sigma_i, "sigma_e": pr.sigma_e, "stimulus_current": pr.stimulus_current,
+                    "stimulus_duration": pr.stimulus_duration, "duration": duration}
+        return FibreResult(
+            model=k.name, x=self.x, t=np.array(rec_t), V=np.array(rec_V), phi_e=np.array(rec_phi),
+            t_murf=np.array(murf_t), murf={name: np.array([m[i] for m in murf]) for i, name in enumerate(self.roles.recorded)},
+            activation_time=act, peak_V=peak, probes={p: (np.array(probe_t), np.array([v[i] for v in probe_V]))
+                                                      for i, p in enumerate(probes)},
+            stimulus_node=self.stim_node, stimulus_times=firing, settings=settings, stats=stats,
+        )
+
+
+def simulate_fibre(model="shorten_fast", duration: float = 30.0, *, length: float = 32.0, dx: float = 0.0625,
+                   stimulus: str | int = "end", firing_times=(0.0,), dt: float = 0.01, **options) -> FibreResult:
+    """One fibre run with the thesis' tissue parameters (``options`` go to :class:`Fibre` and :meth:`Fibre.run`)."""
+    run_keys = {"dt_record", "dt_murf", "probes", "y0", "activation_threshold", "progress"}
+    run_opts = {k: options.pop(k) for k in list(options) if k in run_keys}
+    tissue = {k: options.pop(k) for k in list(options) if k in FibreParameters.__dataclass_fields__}
+    params = FibreParameters(length=length, dx=dx, stimulus_node=stimulus, **tissue)
+    return Fibre(model, params, dt=dt, **options).run(duration, firing_times=firing_times, **run_opts)
+
+
+@dataclass
+class MURF:
+    """A motor unit representative fibre (thesis 4.1.3): one fibre stimulated at its centre by a firing train."""
+
+    model: str
+    firing_times: tuple
+    duration: float
+    options: dict = field(default_factory=dict)  # to simulate_fibre (length, dx, dt, splitting, ...)
+
+    def run(self) -> FibreResult:
+        opts = {"stimulus": "centre", **self.options}
+        return simulate_fibre(self.model, self.duration, firing_times=self.firing_times, **opts)
+
+
+def run_murfs(murfs, processes: int | None = None, progress: bool = True) -> list:
+    """Run several MURFs, over ``processes`` worker processes (default: CPU count; 1 runs in this process).
+
+    Returns their :class:`FibreResult` in the order given (``result.murf`` holds A_1 and A_2 every dt_murf)."""
+    import os
+    import sys
+
+    murfs = list(murfs)
+    processes = processes or os.cpu_count() or 1
+    show = progress and sys.stderr.isatty()
+    results = [None] * len(murfs)
+
+    def report(done):
+        if show:
+            print(f"\rMURFs: {done}/{len(murfs)}", end="" if done < len(murfs) else "\n", file=sys.stderr, flush=True)
+
+    if processes == 1 or len(murfs) <= 1:
+        for i, m in enumerate(murfs):
+            results[i] = m.run()
+            report(i + 1)
+        return results
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # no fork of a process that may hold threads (BLAS, matplotlib)
+    with ctx.Pool(min(processes, len(murfs))) as pool:
+        for done, (i, r) in enumerate(pool.imap_unordered(_indexed, list(enumerate(murfs))), 1):
+            results[i] = r
+            report(done)
+    return results
+
+
+def _indexed(item):
+    i, m = item
+    return i, m.run()

@@ -1,0 +1,263 @@
+"""The fibre runtime: each discrete operator against an independent reference, then the whole fibre.
+
+References: closed-form heat-equation and manufactured phi_e solutions, the
+matrix exponential of the semi-discrete system (scipy.linalg.expm), per-node
+LSODA on the compiled kernels (SciPy odeint, tight tolerances), dense LU
+(numpy) for the generated sparse LU, and the thesis' numbers.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from myoforge.runtime import Kernel, simulate
+from myoforge.runtime.fibre import (Fibre, FibreParameters, simulate_fibre, tridiag_matvec,
+                                    tridiagonal_matrices)
+from myoforge.runtime.protocols import Constant, PulseTimes
+
+FAST = "shorten_fast"
+
+
+def _slope(hs, errs):
+    return float(np.polyfit(np.log(hs), np.log(errs), 1)[0])
+
+
+def _heat_fibre(dx, dt, theta, length=1.0):
+    f = Fibre(FAST, FibreParameters(length=length, dx=dx), dt=dt, theta=theta, coupling="lagged")
+    return f, f.params.sigma_i / (f.params.Am * f.Cm)  # diffusivity [mm^2/ms]
+
+
+def _heat_run(f, t_end):
+    V = np.cos(np.pi * f.x / f.params.length)
+    zero = np.zeros(f.n)
+    for _ in range(int(round(t_end / f.dt))):
+        V = f.diffusion_step(V, zero)
+    return V
+
+
+def test_diffusion_converges_in_space_to_the_heat_equation():
+    """V_t = D V_xx, V = cos(pi x/L) e^{-D pi^2 t/L^2}: second order in h (Crank-Nicolson, tiny dt)."""
+    hs, errs = [0.1, 0.05, 0.025, 0.0125], []
+    for h in hs:
+        f, D = _heat_fibre(h, 1e-4, 0.5)
+        t_end = 0.02
+        exact = np.cos(np.pi * f.x) * np.exp(-D * np.pi**2 * t_end)
+        errs.append(np.max(np.abs(_heat_run(f, t_end) - exact)))
+    assert 1.8 < _slope(hs, errs) < 2.2, errs
+
+
+@pytest.mark.parametrize("theta, order", [(1.0, 1.0), (0.5, 2.0)])
+def test_diffusion_converges_in_time(theta, order):
+    """Against expm of the semi-discrete system M V' = -K V: order 1 (implicit Euler) and 2 (Crank-Nicolson)."""
+    dts, errs = [0.004, 0.002, 0.001, 0.0005], []
+    for dt in dts:
+        f, _ = _heat_fibre(0.05, dt, theta)
+        (md, me), (kd, ke) = f.M, f.K
+        M = np.diag(md) + np.diag(me, 1) + np.diag(me, -1)
+        K = np.diag(kd) + np.diag(ke, 1) + np.diag(ke, -1)
+        t_end = 0.04
+        ref = expm(-np.linalg.solve(M, K) * t_end) @ np.cos(np.pi * f.x)
+        errs.append(np.max(np.abs(_heat_run(f, t_end) - ref)))
+    assert abs(_slope(dts, errs) - order) < 0.15, errs
+
+
+def test_banded_and_lapack_solvers_agree():
+    f1 = Fibre(FAST, FibreParameters(length=2.0, dx=0.05), solver="lapack")
+    f2 = Fibre(FAST, FibreParameters(length=2.0, dx=0.05), solver="banded")
+    rng = np.random.default_rng(1)
+    V, phi = rng.standard_normal(f1.n), rng.standard_normal(f1.n)
+    assert np.allclose(f1.diffusion_step(V, phi), f2.diffusion_step(V, phi), rtol=1e-12, atol=1e-12)
+    assert np.allclose(f1.extracellular_solve(V), f2.extracellular_solve(V), rtol=1e-10, atol=1e-12)
+
+
+def test_extracellular_solve_manufactured_solution():
+    """(s_i+s_e) phi'' = -s_i V'' + i_e (thesis 3.19) with V = cos(pi x/L), phi = cos(2 pi x/L): second order in h."""
+    L = 4.0
+    hs, errs = [0.2, 0.1, 0.05, 0.025], []
+    for h in hs:
+        f = Fibre(FAST, FibreParameters(length=L, dx=h))
+        si, se = f.params.sigma_i, f.params.sigma_e
+        x = f.x
+        V = np.cos(np.pi * x / L)
+        phi_exact = np.cos(2 * np.pi * x / L)  # zero mean on [0, L]
+        i_e = -(si + se) * (2 * np.pi / L) ** 2 * phi_exact - si * (np.pi / L) ** 2 * V
+        errs.append(np.max(np.abs(f.extracellular_solve(V, i_e) - phi_exact)))
+    assert 1.8 < _slope(hs, errs) < 2.2, errs
+    assert errs[-1] < 1e-3
+
+
+def test_extracellular_potential_is_the_1d_bidomain_relation():
+    """No extracellular stimulus, sealed ends: phi_e = -s_i/(s_i+s_e) (V - mean V), exactly (the FE matrices are proportional)."""
+    f = Fibre(FAST, FibreParameters(length=3.0, dx=0.1))
+    V = np.tanh(4 * (f.x - 1.2)) * 50 - 30
+    phi = f.extracellular_solve(V)
+    si, se = f.params.sigma_i, f.params.sigma_e
+    w = tridiag_matvec(*f.M0, np.ones(f.n))
+    expect = -si / (si + se) * (V - np.dot(w, V) / w.sum())
+    assert np.allclose(phi, expect, atol=1e-10)
+
+
+def test_mass_and_stiffness_matrices():
+    """Row sums: the mass matrix integrates 1 to the length, the stiffness annihilates constants and
+    gives int s (x^2)'' phi = -2 s h for interior nodes of x^2."""
+    d, e = tridiagonal_matrices(11, 0.1, 3.0, "mass")
+    assert np.isclose(d.sum() + 2 * e.sum(), 3.0 * 1.0)
+    kd, ke = tridiagonal_matrices(11, 0.1, 2.0, "stiffness")
+    x = np.linspace(0, 1, 11)
+    assert np.allclose(tridiag_matvec(kd, ke, np.ones(11)), 0.0)
+    assert np.allclose(tridiag_matvec(kd, ke, x**2)[1:-1], -2 * 2.0 * 0.1)
+
+
+# -- the batched implicit reaction step ---------------------------------------
+
+@pytest.fixture(scope="module")
+def ap_states():
+    """States of one fast cell along an AP (every 0.1 ms over 8 ms), with the stimulus each saw."""
+    k = Kernel(FAST)
+    stim = PulseTimes(times=(0.5,), amplitude=150.0, width=0.5)
+    r = simulate(k, 8.0, dt_out=0.1, inputs={"wal_environment/I_HH": stim}, rtol=1e-10, atol=1e-12)
+    return k, np.ascontiguousarray(r.states.T), r.t, stim.values(r.t)
+
+
+def test_generated_sparse_lu_solves_the_newton_system(ap_states):
+    """lu_factor_batch/lu_solve_batch against numpy's dense solve of (I - gamma J) x = b."""
+    k, Y, t, u = ap_states
+    mod = k.module
+    n = Y.shape[1]
+    P = np.ascontiguousarray(np.repeat(k.parameters()[:, None], n, 1))
+    U = np.ascontiguousarray(u[None, :])
+    jv = mod.jacobian_batch(0.0, Y, P, U)
+    gamma = np.geomspace(1e-4, 1.0, n)
+    lu = mod.lu_factor_batch(gamma, jv)
+    b = np.random.default_rng(0).standard_normal(Y.shape)
+    x = b.copy()
+    mod.lu_solve_batch(lu, x)
+    for c in range(0, n, 7):
+        A = np.eye(k.n_states) - gamma[c] * k.jacobian_sparse(jv[:, c]).toarray()
+        ref = np.linalg.solve(A, b[:, c])
+        assert np.max(np.abs(x[:, c] - ref)) <= 1e-9 * np.max(np.abs(ref))
+    assert mod.LU_NNZ >= mod.JAC_NNZ and sorted(mod.LU_ORDER) == list(range(k.n_states))
+
+
+@pytest.mark.parametrize("method, order", [("backward_euler", 1), ("sdirk2", 2)])
+def test_batch_step_against_lsoda_per_node(ap_states, method, order):
+    """One step from every state along the AP against SciPy LSODA at rtol 1e-10; errors shrink at the method's order."""
+    from scipy.integrate import odeint
+
+    from myoforge.runtime._batch import BatchStepper
+
+    k, Y, t, u = ap_states
+    mod = k.module
+    n = Y.shape[1]
+    P = np.ascontiguousarray(np.repeat(k.parameters()[:, None], n, 1))
+    U = np.ascontiguousarray(u[None, :])
+    iv = k.state_index("wal_environment/vS")
+    p = k.parameters()
+    scale = np.maximum(np.abs(k.initial_state()), 1e-4)
+    errs = []
+    hs = (0.01, 0.005)
+    for h in hs:
+        ref = np.empty(n)
+        for c in range(n):
+            uc = np.array([u[c]])
+            sol = odeint(lambda yy, tt: mod.rhs(tt, yy, p, uc), Y[:, c], [0.0, h],
+                         Dfun=lambda yy, tt: mod.jacobian(tt, yy, p, uc), rtol=1e-11, atol=1e-13, mxstep=100000)
+            ref[c] = sol[-1, iv]
+        s = BatchStepper(mod, method, rtol=1e-7, atol=1e-7 * scale, max_newton=10, max_halvings=0)
+        Z = Y.copy()
+        assert s.advance(0.0, h, Z, P, U) is None
+        errs.append(np.max(np.abs(Z[iv] - ref)))
+    # local error O(h^{order+1})
+    observed = np.log(errs[0] / errs[1]) / np.log(2)
+    assert observed > order + 0.6, errs
+    if method == "sdirk2":
+        assert errs[0] < 0.05  # mV, over the whole AP including the upstroke
+
+
+def test_fibre_cv_with_the_batch_step_matches_per_node_lsoda():
+    """Same fibre, same splitting and dt = 0.01 ms: the SDIRK2 batch reaction vs per-node LSODA (rtol 1e-8): CV within 0.5 %."""
+    opts = dict(length=6.0, dx=0.25, dt=0.01, dt_record=0.5)
+    a = simulate_fibre(FAST, 4.0, reaction="sdirk2", **opts)
+    b = simulate_fibre(FAST, 4.0, reaction="lsoda", **opts)
+    cv_a, cv_b = a.conduction_velocity(), b.conduction_velocity()
+    assert abs(cv_a - cv_b) / cv_b < 0.005, (cv_a, cv_b)
+    assert np.max(np.abs(a.activation_time - b.activation_time)) < 0.01  # ms
+
+
+def test_heun_reference_path_agrees_with_the_implicit_step():
+    """The explicit reference (Heun at dt/40) and SDIRK2 give the same fibre CV at the same splitting."""
+    opts = dict(length=4.0, dx=0.25, dt=0.01, dt_record=0.5)
+    a = simulate_fibre(FAST, 3.0, reaction="sdirk2", **opts)
+    b = simulate_fibre(FAST, 3.0, reaction="heun", reaction_substeps=40, **opts)
+    assert abs(a.conduction_velocity() - b.conduction_velocity()) / b.conduction_velocity() < 0.005
+
+
+# -- the whole fibre ------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def fast_fibre():
+    return simulate_fibre(FAST, 12.0, length=20.0, dx=0.25, stimulus="end", dt_record=0.1, probes=[40])
+
+
+def test_ap_propagates_from_the_stimulated_end(fast_fibre):
+    r = fast_fibre
+    act = r.activation_time
+    assert np.all(np.isfinite(act[r.x > 1.0]))
+    assert np.all(np.diff(act[r.x > 1.0]) > 0)  # later with distance
+    # thesis Fig. 4.3: peak about 35 mV (the single cell peaks at 34.9 mV)
+    assert 28.0 < r.propagated_peak() < 40.0
+    # the recorded probe trace and the 0.1 ms record agree at the probe node
+    tp, vp = r.probes[40]
+    assert np.allclose(np.interp(r.t, tp, vp), r.V[:, 40], atol=1e-9)
+
+
+def test_conduction_velocity_at_a_moderate_grid(fast_fibre):
+    """CV at 0.25 mm: between 1.5 and 2.5 m/s (thesis: 2.033 m/s converged at 0.0625 mm, higher at coarser grids;
+    our values and why they are lower are in docs/fibre_cv_study.md)."""
+    cv = fast_fibre.conduction_velocity()
+    assert 1.5 < cv < 2.5, cv
+    # the two CV definitions agree to a few per cent far from the stimulus
+    assert abs(fast_fibre.conduction_velocity_thesis(15.0) - cv) / cv < 0.05
+
+
+def test_murf_record_and_save(tmp_path):
+    from myoforge.runtime.fibre import MURF, run_murfs
+
+    murfs = [MURF(FAST, (0.0, 20.0), 30.0, dict(length=4.0, dx=0.25)),
+             MURF("shorten_slow", (0.0,), 30.0, dict(length=4.0, dx=0.25))]
+    results = run_murfs(murfs, processes=2, progress=False)
+    for r in results:
+        a2 = r.murf["razumova/A_2"]
+        assert a2.shape == (31, r.x.size) and np.allclose(np.diff(r.t_murf), 1.0)
+        assert a2.max() > 3 * a2[0].max()  # crossbridges cycle after the AP (rest: 0.23 slow)
+        assert r.stimulus_node == (r.x.size - 1) // 2
+    fast = results[0].murf["razumova/A_2"][:, results[0].stimulus_node]
+    assert fast[25] > fast[19]  # the second firing at 20 ms raises A_2 again
+    path = tmp_path / "murf.npz"
+    results[0].save(path)
+    d = np.load(path)
+    assert np.array_equal(d["murf:razumova/A_2"], results[0].murf["razumova/A_2"])
+
+
+def test_cli_simulate_fibre(tmp_path, capsys):
+    from myoforge.cli import main
+
+    out = tmp_path / "f.npz"
+    rc = main(["simulate-fibre", "--length", "4", "--dx", "0.25", "--duration", "3", "--save", str(out),
+               "--plot", str(tmp_path / "f.png")])
+    text = capsys.readouterr().out
+    assert rc == 0 and "conduction velocity" in text and out.exists() and (tmp_path / "f.png").exists()
+    assert main(["simulate-fibre", "--dx", "0.3", "--duration", "1"]) == 2
+    assert "does not divide" in capsys.readouterr().err
+
+
+def test_bad_fibre_settings_are_clear():
+    with pytest.raises(ValueError, match="splitting"):
+        Fibre(FAST, splitting="lie")
+    with pytest.raises(ValueError, match="divide"):
+        Fibre(FAST, dt=0.01).run(0.015)
+    with pytest.raises(KeyError, match="no state named"):
+        from myoforge.runtime.fibre import CellRoles
+
+        Fibre(FAST, roles=CellRoles("x/V", "wal_environment/I_HH", None))
