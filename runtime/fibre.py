@@ -36,7 +36,11 @@ exactly), which removes the splitting error of the lag.
 
 Splitting: ``"godunov"`` (reaction dt, diffusion dt; first order, as the
 thesis) or ``"strang"`` (reaction dt/2, diffusion dt, reaction dt/2; second
-order with Crank-Nicolson).
+order with Crank-Nicolson; consecutive half reactions are merged into one
+call between output times, so Strang costs what Godunov costs).  With
+Crank-Nicolson, the diffusion steps during a stimulus pulse and the two after
+it are implicit Euler (Rannacher's start-up), because Crank-Nicolson rings on
+the stimulated node's spike.
 
 Units, in one place.  Cell models: V [mV], t [ms], currents [uA/cm^2],
 C_m [uF/cm^2].  Tissue: x [mm], sigma [mS/mm], Am [1/mm], Cm [uF/mm^2],
@@ -331,22 +335,23 @@ class Fibre:
         th, dt = self.theta, self.dt
         (md, me), (kd, ke) = self.M, self.K_diff
         self._A = _SPDTridiagonal(md + th * dt * kd, me + th * dt * ke, self.solver)
+        # Rannacher start-up: Crank-Nicolson rings on the stimulus spike (its amplification tends to -1 for
+        # the grid's highest modes), so steps during a pulse and the two after it use implicit Euler
+        self._A_ie = _SPDTridiagonal(md + dt * kd, me + dt * ke, self.solver) if th < 1.0 else self._A
         (ld, le) = self.L
         # phi_e gauge: pin node 0, then shift to zero mean (L is singular with no-flux ends)
         self._Lr = _SPDTridiagonal(ld[1:].copy(), le[1:].copy(), self.solver)
 
-    def diffusion_step(self, V_hat, phi_e, dt=None):
-        """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n."""
-        if dt is not None and dt != self.dt:
-            raise ValueError("the diffusion matrix is factorised for the fibre's dt")
-        th, dt = self.theta, self.dt
+    def diffusion_step(self, V_hat, phi_e, implicit_euler: bool = False):
+        """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n (``implicit_euler``: theta = 1 for this step)."""
+        th, dt = (1.0 if implicit_euler else self.theta), self.dt
         (md, me), (kd, ke) = self.M, self.K_diff
         b = tridiag_matvec(md, me, V_hat)
         if th < 1.0:
             b -= (1.0 - th) * dt * tridiag_matvec(kd, ke, V_hat)
         if self.coupling == "lagged":
             b -= dt * tridiag_matvec(*self.K, phi_e)
-        return self._A.solve(b)
+        return (self._A_ie if th == 1.0 else self._A).solve(b)
 
     def extracellular_solve(self, V, i_e=None):
         """Step 3: phi_e from V (and nodal values of i_e [uA/mm^3], the I_s1 of eq. 3.19), zero mean."""
@@ -400,7 +405,17 @@ class Fibre:
     # -- driver -------------------------------------------------------------
     def run(self, duration: float, *, firing_times=(0.0,), dt_record: float = 0.1, dt_murf: float = 1.0,
             probes=(), y0=None, activation_threshold: float = -20.0, progress: bool = False) -> FibreResult:
-        """Simulate ``duration`` ms; the stimulated node gets a pulse at each of ``firing_times``."""
+        """Simulate ``duration`` ms; the stimulated node gets a pulse at each of ``firing_times``.
+
+        A pulse is on during the reaction steps whose midpoint lies inside
+        ``[t_k, t_k + stimulus_duration)`` (pulse edges on the dt grid are exact).
+        V and phi_e are recorded every ``dt_record`` ms, the ``roles.recorded``
+        states (A_1, A_2) every ``dt_murf`` ms, and V at the ``probes`` nodes
+        every step (with Strang splitting, probes make every step synchronised,
+        i.e. two half reactions instead of one merged call).  Activation times
+        are the times of maximum dV/dt in each node's first AP, from the
+        per-step samples after the diffusion step, refined by a parabola
+        through the three rates around the maximum."""
         k, pr, dt = self.kernel, self.params, self.dt
         n_steps = int(round(duration / dt))
         if abs(n_steps * dt - duration) > 1e-9 * max(duration, 1.0) or n_steps < 1:
@@ -464,7 +479,8 @@ class Fibre:
                 self._react(stepper, t, 0.5 * dt, Y, P, U)
             c1 = clock()
             timing["reaction"] += c1 - c0
-            Y[self.iv] = self.diffusion_step(Y[self.iv], phi)
+            smooth = self.theta < 1.0 and any(stim_on(t + f * dt) for f in (0.5, -0.5, -1.5, -2.5))
+            Y[self.iv] = self.diffusion_step(Y[self.iv], phi, implicit_euler=smooth)
             c2 = clock()
             timing["diffusion"] += c2 - c1
             # the sample for activation times: after the diffusion (Godunov: the end of the step;

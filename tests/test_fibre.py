@@ -261,3 +261,43 @@ def test_bad_fibre_settings_are_clear():
         from myoforge.runtime.fibre import CellRoles
 
         Fibre(FAST, roles=CellRoles("x/V", "wal_environment/I_HH", None))
+
+
+def _apply_plan(plan, A, b):
+    """Run the LU plan in Python (the same eliminations the C printer emits) on a dense matrix A."""
+    idx = plan.slot_map()
+    a = np.zeros(plan.nnz)
+    for (r, c), s in idx.items():
+        a[s] = A[r, c]
+    for piv, below, right in plan.steps():
+        d = idx[(piv, piv)]
+        a[d] = 1.0 / a[d]
+        for r in below:
+            a[idx[(r, piv)]] *= a[d]
+            for c in right:
+                a[idx[(r, c)]] -= a[idx[(r, piv)]] * a[idx[(piv, c)]]
+    x = b.copy()
+    for piv, below, _ in plan.steps():
+        for r in below:
+            x[r] -= a[idx[(r, piv)]] * x[piv]
+    for piv, _, right in reversed(plan.steps()):
+        x[piv] = (x[piv] - sum(a[idx[(piv, c)]] * x[c] for c in right)) * a[idx[(piv, piv)]]
+    return x
+
+
+def test_sparse_lu_plan_on_random_patterns():
+    """The static plan (ordering, fill, elimination list) solves random sparse systems like a dense solver."""
+    from myoforge.codegen.passes.sparse_lu import plan_lu, symbolic_fill
+
+    rng = np.random.default_rng(7)
+    for trial in range(40):
+        n = int(rng.integers(1, 30))
+        mask = rng.random((n, n)) < rng.uniform(0.02, 0.3)
+        rows, cols = np.nonzero(mask)
+        plan = plan_lu(n, list(rows), list(cols))
+        A = np.where(mask, rng.standard_normal((n, n)), 0.0) + np.eye(n) * (n + 2.0)  # diagonally dominant
+        b = rng.standard_normal(n)
+        assert np.allclose(_apply_plan(plan, A, b), np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+        pattern = set(zip(rows, cols)) | {(i, i) for i in range(n)}
+        assert set(plan.slots) >= pattern
+        assert len(plan.slots) <= len(symbolic_fill(n, pattern, list(range(n))))  # never worse than no reordering
