@@ -104,13 +104,15 @@ class CellRoles:
             roles = (v[0], s[0], cm[0] if cm else None, tuple(n for n in kernel.state_names if n.rsplit("/", 1)[-1] in ("A_1", "A_2")))
         return cls(*roles)
 
-    def check(self, kernel: Kernel):
+    def check(self, kernel: Kernel, units: bool = True):
         kernel.state_index(self.voltage)
         kernel.input_index(self.stimulus)
         if self.capacitance is not None:
             kernel.parameter_index(self.capacitance)
         for n in self.recorded:
             kernel.state_index(n)
+        if not units:
+            return
         expected = {self.voltage: "millivolt", self.stimulus: "microA_per_cm2", kernel.voi_name: "millisecond"}
         if self.capacitance is not None:
             expected[self.capacitance] = "microF_per_cm2"
@@ -118,7 +120,7 @@ class CellRoles:
                  if kernel.units.get(n) != u]
         if wrong:
             raise ValueError(f"{kernel.name}: the fibre's unit conversions assume mV, ms, uA/cm^2 and uF/cm^2: "
-                             + "; ".join(wrong))
+                             + "; ".join(wrong) + " (check_units=False if they are these units under other names)")
 
 
 @dataclass
@@ -286,7 +288,7 @@ class Fibre:
                  reaction: str = "sdirk2", reaction_substeps: int = 1, lumped_mass: bool = False,
                  solver: str = "lapack", roles: CellRoles | None = None, cell_parameters=None,
                  newton_rtol: float = 1e-5, lsoda_tol: tuple = (1e-8, 1e-10), block: int = 16,
-                 max_jac_age: int = 5):
+                 max_jac_age: int = 5, check_units: bool = True):
         self.kernel = kernel if isinstance(kernel, Kernel) else Kernel(kernel)
         self.params = params or FibreParameters()
         if splitting not in SPLITTINGS:
@@ -302,7 +304,7 @@ class Fibre:
         self.dt, self.splitting, self.theta, self.coupling = dt, splitting, theta, coupling
         self.reaction, self.reaction_substeps, self.solver = reaction, reaction_substeps, solver
         self.roles = roles or CellRoles.for_kernel(self.kernel)
-        self.roles.check(self.kernel)
+        self.roles.check(self.kernel, check_units)
         k = self.kernel
         self.n = self.params.n_nodes()
         self.x = np.linspace(0.0, self.params.length, self.n)

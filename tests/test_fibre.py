@@ -7,6 +7,8 @@ LSODA on the compiled kernels (SciPy odeint, tight tolerances), dense LU
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -301,3 +303,21 @@ def test_sparse_lu_plan_on_random_patterns():
         pattern = set(zip(rows, cols)) | {(i, i) for i in range(n)}
         assert set(plan.slots) >= pattern
         assert len(plan.slots) <= len(symbolic_fill(n, pattern, list(range(n))))  # never worse than no reordering
+
+
+def test_any_kernel_with_a_voltage_and_a_stimulus(fresh_cache):
+    """A fibre of another compiled model: its unit names are checked (clear error), or taken as given."""
+    from conftest import compiled
+
+    from myoforge.runtime.fibre import CellRoles
+
+    small = Kernel(compiled(Path(__file__).parent / "models" / "hh_small.cellml", inputs=["membrane/i_stim"]))
+    roles = CellRoles("membrane/V", "membrane/i_stim", None)
+    with pytest.raises(ValueError, match=r"membrane/i_stim is in 'mV_per_ms'"):
+        Fibre(small, FibreParameters(length=2.0, dx=0.1), roles=roles)
+    f = Fibre(small, FibreParameters(length=2.0, dx=0.1, stimulus_current=50.0), roles=roles, check_units=False)
+    r = f.run(1.0, dt_record=0.1)
+    assert np.all(np.isfinite(r.V))
+    # at the end of the 0.1 ms pulse the stimulated end is depolarised, and the depolarisation spreads
+    assert r.V[1, 0] > r.V[1, -1] + 1.0
+    assert r.V[1, 2] > r.V[0, 2] + 0.1

@@ -1,0 +1,508 @@
+"""Quasi-static incompressible finite elasticity: triquadratic displacement, trilinear pressure (Q2/Q1).
+
+Total Lagrangian form (thesis 3.1.3, 3.2.4).  Unknowns: nodal displacements
+u (27-node hexahedra) and a hydrostatic pressure p (8-node hexahedra on the
+corner nodes).  With P = F S the first Piola-Kirchhoff stress, the residuals
+are
+
+    R_u[a, i] = int P_iJ dN_a/dX_J dV - (external forces)
+    R_p[b]    = -int Np_b (J - 1) dV
+
+and the consistent tangent is assembled from dP/dF and dP/dp (the system is
+solved with SciPy's SuperLU, COLAMD ordering).  3 x 3 x 3 Gauss points per
+element.
+
+Material (eqs. 3.43-3.52): incompressible Mooney-Rivlin plus a Cauchy stress
+along the local fibre direction a0 (unit, in the reference configuration),
+
+    S = 2 c1 I + 2 c2 (I1 I - C) - p J C^-1 + J sigma_f(lambda)/lambda^2 a0 (x) a0,
+    sigma_f = (A1 + A2)/140 sigma_passive f_passive(lambda) + A2/A2max sigma_active f_active(lambda),
+
+lambda = |F a0| the fibre stretch (the fibre term is J F^-1 (sigma_f a a) F^-T
+with a = F a0/lambda, eqs. 3.46-3.47).  Units: mm, N, MPa (N/mm^2); A_1, A_2
+in micromolar.
+
+This module is the NumPy implementation (vectorised over all elements and
+quadrature points); the generated-C hot path the issue asks for is not
+written yet.
+"""
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sps
+from scipy.sparse.linalg import splu
+
+from .errors import IntegrationError
+
+# -- 1D bases on [0, 1] --------------------------------------------------------
+
+_GAUSS3_X = np.array([0.5 - np.sqrt(0.15), 0.5, 0.5 + np.sqrt(0.15)])
+_GAUSS3_W = np.array([5.0, 8.0, 5.0]) / 18.0
+
+
+def _q2(x):
+    return np.stack([2 * (x - 0.5) * (x - 1), -4 * x * (x - 1), 2 * x * (x - 0.5)], -1)
+
+
+def _dq2(x):
+    return np.stack([4 * x - 3, -8 * x + 4, 4 * x - 1], -1)
+
+
+def _q1(x):
+    return np.stack([1 - x, x], -1)
+
+
+def _dq1(x):
+    return np.stack([-np.ones_like(x), np.ones_like(x)], -1)
+
+
+def tensor_basis(points, order):
+    """Values (nq, nb) and reference gradients (nq, nb, 3) of the 3D tensor-product basis at points (nq, 3).
+
+    Basis index b = i + m j + m^2 k for the 1D indices (i, j, k) along xi_1, xi_2, xi_3, m = order + 1."""
+    f, df = (_q2, _dq2) if order == 2 else (_q1, _dq1)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    fx, fy, fz = f(x), f(y), f(z)
+    dx, dy, dz = df(x), df(y), df(z)
+    N = np.einsum("qi,qj,qk->qkji", fx, fy, fz).reshape(len(points), -1)
+    g1 = np.einsum("qi,qj,qk->qkji", dx, fy, fz).reshape(len(points), -1)
+    g2 = np.einsum("qi,qj,qk->qkji", fx, dy, fz).reshape(len(points), -1)
+    g3 = np.einsum("qi,qj,qk->qkji", fx, fy, dz).reshape(len(points), -1)
+    return N, np.stack([g1, g2, g3], -1)
+
+
+def gauss_points():
+    """3 x 3 x 3 Gauss points on [0, 1]^3 and weights."""
+    g = _GAUSS3_X
+    pts = np.array([[g[i], g[j], g[k]] for k in range(3) for j in range(3) for i in range(3)])
+    w = np.array([_GAUSS3_W[i] * _GAUSS3_W[j] * _GAUSS3_W[k] for k in range(3) for j in range(3) for i in range(3)])
+    return pts, w
+
+
+# -- meshes --------------------------------------------------------------------
+
+@dataclass
+class HexMesh:
+    """27-node hexahedra (node b of an element at local xi = (i, j, k)/2, b = i + 3j + 9k) and their 8 corner nodes.
+
+    ``nodes`` (n, 3) reference coordinates; ``elements`` (ne, 27) node indices; ``corners`` (ne, 8)
+    indices into the pressure nodes ``pressure_nodes`` (which index ``nodes``)."""
+
+    nodes: np.ndarray
+    elements: np.ndarray
+    corners: np.ndarray
+    pressure_nodes: np.ndarray
+    labels: np.ndarray | None = None
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.nodes)
+
+    @property
+    def n_pressure(self) -> int:
+        return len(self.pressure_nodes)
+
+
+_CORNER_LOCAL = np.array([i + 3 * j + 9 * k for k in (0, 2) for j in (0, 2) for i in (0, 2)])
+
+
+def _with_corners(nodes, elements, labels=None):
+    corner_nodes = np.unique(elements[:, _CORNER_LOCAL])
+    index = -np.ones(len(nodes), dtype=np.int64)
+    index[corner_nodes] = np.arange(len(corner_nodes))
+    return HexMesh(nodes, elements, index[elements[:, _CORNER_LOCAL]], corner_nodes, labels)
+
+
+# VTK's triquadratic hexahedron: 8 corners, 12 edge midpoints, 6 face centres (-x, +x, -y, +y, -z, +z),
+# the centre; as our local indices i + 3 j + 9 k
+VTK_HEX27 = np.array([0, 2, 8, 6, 18, 20, 26, 24, 1, 5, 7, 3, 19, 23, 25, 21, 9, 11, 17, 15,
+                      12, 14, 10, 16, 4, 22, 13])
+
+
+def read_mesh(path, labels: str | None = None) -> HexMesh:
+    """A 27-node hexahedral mesh from any file meshio reads (VTK's node order); ``labels``: the cell-data
+    name of per-element labels (e.g. compartments), if any."""
+    import meshio
+
+    try:
+        mm = meshio.read(path)
+    except Exception as exc:  # meshio raises many types
+        raise ValueError(f"{path}: cannot read the mesh ({exc})") from None
+    blocks = [(i, c) for i, c in enumerate(mm.cells) if c.type == "hexahedron27"]
+    if not blocks:
+        kinds = ", ".join(sorted({c.type for c in mm.cells})) or "none"
+        raise ValueError(f"{path}: no 27-node hexahedra (hexahedron27) in the mesh; cell types: {kinds}")
+    elements = np.concatenate([c.data for _, c in blocks])
+    ours = np.empty_like(elements)
+    ours[:, VTK_HEX27] = elements
+    lab = None
+    if labels is not None:
+        if labels not in mm.cell_data:
+            raise ValueError(f"{path}: no cell data named {labels!r}; has {sorted(mm.cell_data)}")
+        lab = np.concatenate([mm.cell_data[labels][i] for i, _ in blocks])
+    return _with_corners(np.asarray(mm.points[:, :3], dtype=float), ours.astype(np.int64), lab)
+
+
+def box_mesh(size=(1.0, 1.0, 1.0), shape=(1, 1, 1), mapping=None) -> HexMesh:
+    """A structured mesh of ``shape`` (nx, ny, nz) 27-node elements on the box [0, size].
+
+    ``mapping(X) -> X'`` (arrays (n, 3)) maps the node positions, e.g. to skew or curve the block; the
+    elements stay isoparametric (their geometry is the quadratic interpolation of the mapped nodes)."""
+    nx, ny, nz = shape
+    gx, gy, gz = (np.linspace(0.0, s, 2 * n + 1) for s, n in zip(size, shape))
+    X, Y, Z = np.meshgrid(gx, gy, gz, indexing="ij")
+    nodes = np.stack([X.ravel(order="F"), Y.ravel(order="F"), Z.ravel(order="F")], -1)
+    mx, my = 2 * nx + 1, 2 * ny + 1
+
+    def nid(i, j, k):
+        return i + mx * (j + my * k)
+
+    elements = []
+    for ez in range(nz):
+        for ey in range(ny):
+            for ex in range(nx):
+                elements.append([nid(2 * ex + i, 2 * ey + j, 2 * ez + k)
+                                 for k in range(3) for j in range(3) for i in range(3)])
+    elements = np.array(elements, dtype=np.int64)
+    if mapping is not None:
+        nodes = np.asarray(mapping(nodes), dtype=float)
+    return _with_corners(nodes, elements)
+
+
+# -- the material law ----------------------------------------------------------
+
+@dataclass
+class MuscleMaterial:
+    """Mooney-Rivlin plus the thesis' fibre stress (eqs. 3.46-3.52); stresses in MPa."""
+
+    c1: float       # MPa; the thesis gives no values for c1, c2 or A2_max, so they have no defaults
+    c2: float       # MPa
+    A2_max: float   # micromolar: "the maximum possible value of A_2" (eq. 3.51)
+    sigma_passive: float = 0.3  # MPa (thesis 3.1.3)
+    sigma_active: float = 0.3   # MPa
+    lambda_ofl: float = 1.4
+    crossbridges_total: float = 140.0  # micromolar (A_1 + A_2 normalisation, eq. 3.50)
+
+
+def f_passive(lam, lambda_ofl=1.4):
+    """Eq. 3.48 and its derivative: 0 (lambda <= 1), 0.05 (e^{6.6(lambda-1)} - 1), then linear beyond lambda_ofl."""
+    lam = np.asarray(lam, dtype=float)
+    e = 0.05 * (np.exp(6.6 * (np.minimum(lam, lambda_ofl) - 1.0)) - 1.0)
+    f = np.where(lam <= 1.0, 0.0, np.where(lam <= lambda_ofl, e, 4.6244 * lam - 5.8234))
+    df = np.where(lam <= 1.0, 0.0, np.where(lam <= lambda_ofl, 0.33 * np.exp(6.6 * (np.minimum(lam, lambda_ofl) - 1.0)), 4.6244))
+    return f, df
+
+
+def f_active(lam, lambda_ofl=1.4):
+    """Eq. 3.49 and its derivative: -25/(4 l^2) lambda^2 + 25/(2 l) lambda - 5.25 on [0.6 l, 1.4 l], else 0."""
+    lam = np.asarray(lam, dtype=float)
+    L = lambda_ofl
+    inside = (lam >= 0.6 * L) & (lam <= 1.4 * L)
+    f = np.where(inside, -25.0 / (4 * L * L) * lam**2 + 25.0 / (2 * L) * lam - 5.25, 0.0)
+    df = np.where(inside, -25.0 / (2 * L * L) * lam + 25.0 / (2 * L), 0.0)
+    return f, df
+
+
+def _inv3(M):
+    return np.linalg.inv(M)
+
+
+def material_response(mat: MuscleMaterial, F, p, a0, A1, A2):
+    """S (..., 3, 3), the tangent CC = 2 dS/dC (..., 3, 3, 3, 3), dS/dp (..., 3, 3), and the fibre stretch.
+
+    Arrays broadcast over leading axes (elements, quadrature points)."""
+    I = np.eye(3)
+    C = np.einsum("...kI,...kJ->...IJ", F, F)
+    Ci = _inv3(C)
+    J = np.linalg.det(F)
+    I1 = np.trace(C, axis1=-2, axis2=-1)
+    lam2 = np.einsum("...I,...IJ,...J->...", a0, C, a0)
+    lam = np.sqrt(lam2)
+    fp, dfp = f_passive(lam, mat.lambda_ofl)
+    fa, dfa = f_active(lam, mat.lambda_ofl)
+    cp = (A1 + A2) / mat.crossbridges_total * mat.sigma_passive
+    ca = A2 / mat.A2_max * mat.sigma_active
+    sig = cp * fp + ca * fa
+    dsig = cp * dfp + ca * dfa
+    aa = np.einsum("...I,...J->...IJ", a0, a0)
+    g = J * sig / lam2
+    S = (2 * mat.c1 + 2 * mat.c2 * I1)[..., None, None] * I - 2 * mat.c2 * C \
+        - (p * J)[..., None, None] * Ci + g[..., None, None] * aa
+    dS_dp = -J[..., None, None] * Ci
+    # tangent 2 dS/dC
+    II = np.einsum("IJ,KL->IJKL", I, I)
+    Isym = 0.5 * (np.einsum("IK,JL->IJKL", I, I) + np.einsum("IL,JK->IJKL", I, I))
+    CC = 4 * mat.c2 * (II - Isym)
+    CiCi = np.einsum("...IJ,...KL->...IJKL", Ci, Ci)
+    Cdev = np.einsum("...IK,...JL->...IJKL", Ci, Ci) + np.einsum("...IL,...JK->...IJKL", Ci, Ci)
+    CC = CC + (-p * J)[..., None, None, None, None] * (CiCi - Cdev)
+    # fibre: g(lam2, J) a0 a0;  2 dg/dC = 2 dg/dlam2 a0 a0 + dg/dJ J Ci
+    dg_dlam2 = J * (lam * dsig - 2 * sig) / (2 * lam2 * lam2)
+    dg_dJ = sig / lam2
+    CC = CC + (2 * dg_dlam2)[..., None, None, None, None] * np.einsum("...IJ,...KL->...IJKL", aa, aa) \
+        + (dg_dJ * J)[..., None, None, None, None] * np.einsum("...IJ,...KL->...IJKL", aa, Ci)
+    return S, CC, dS_dp, lam, sig
+
+
+# -- the problem ---------------------------------------------------------------
+
+@dataclass
+class Solution:
+    u: np.ndarray            # (n_nodes, 3)
+    p: np.ndarray            # (n_pressure,)
+    newton_residuals: list = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
+class Mechanics:
+    """The Q2/Q1 problem on a :class:`HexMesh` with a :class:`MuscleMaterial`.
+
+    ``fibre``: (ne, nq, 3) directions at the quadrature points, a (3,) vector for all, a function
+    of the reference positions (m, 3) -> (m, 3), or ``"xi1"`` (the element's xi_1 direction, as the
+    thesis); normalised here.  A_1 and A_2 are (ne, nq) arrays (or
+    scalars) set with :meth:`set_activation`."""
+
+    def __init__(self, mesh: HexMesh, material: MuscleMaterial, fibre="xi1"):
+        self.mesh = mesh
+        self.material = material
+        pts, w = gauss_points()
+        self.N2, dN2 = tensor_basis(pts, 2)
+        self.N1, _ = tensor_basis(pts, 1)
+        Xe = mesh.nodes[mesh.elements]  # (ne, 27, 3)
+        Jac = np.einsum("eaI,qaj->eqIj", Xe, dN2)  # dX_I/dxi_j
+        det = np.linalg.det(Jac)
+        if np.any(det <= 0):
+            bad = int(np.argmax((det <= 0).any(axis=1)))
+            raise ValueError(f"element {bad} is inverted or degenerate (det dX/dxi <= 0 at a Gauss point)")
+        Jinv = np.linalg.inv(Jac)  # dxi_j/dX_I
+        self.G = np.einsum("qaj,eqjI->eqaI", dN2, Jinv)  # dN_a/dX_I  (ne, nq, 27, 3)
+        self.wdet = det * w  # (ne, nq)
+        self.volume = float(self.wdet.sum())
+        ne, nq = det.shape
+        self.points = np.einsum("qa,eaI->eqI", self.N2, Xe)  # reference positions of the Gauss points
+        if isinstance(fibre, str) and fibre == "xi1":
+            d = Jac[..., 0]
+            self.a0 = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        elif callable(fibre):
+            a = np.asarray(fibre(self.points.reshape(-1, 3)), dtype=float).reshape(ne, nq, 3)
+            self.a0 = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        else:
+            a = np.broadcast_to(np.asarray(fibre, dtype=float), (ne, nq, 3))
+            self.a0 = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        self.A1 = np.zeros((ne, nq))
+        self.A2 = np.zeros((ne, nq))
+        self.n_u = 3 * mesh.n_nodes
+        self.n = self.n_u + mesh.n_pressure
+        self._pattern()
+
+    def set_activation(self, A1, A2):
+        ne, nq = self.wdet.shape
+        self.A1 = np.broadcast_to(np.asarray(A1, dtype=float), (ne, nq)).copy()
+        self.A2 = np.broadcast_to(np.asarray(A2, dtype=float), (ne, nq)).copy()
+
+    # degrees of freedom: u of node a, component i -> 3a + i; p of pressure node b -> n_u + b
+    def _element_dofs(self):
+        m = self.mesh
+        du = (3 * m.elements[:, :, None] + np.arange(3)).reshape(len(m.elements), 81)
+        dp = self.n_u + m.corners
+        return np.concatenate([du, dp], axis=1)  # (ne, 89)
+
+    def _pattern(self):
+        dofs = self._element_dofs()
+        ne, nd = dofs.shape
+        rows = np.repeat(dofs, nd, axis=1).ravel()
+        cols = np.tile(dofs, (1, nd)).ravel()
+        key = rows.astype(np.int64) * self.n + cols
+        uniq, inv = np.unique(key, return_inverse=True)
+        self._slot = inv
+        self._rows = (uniq // self.n).astype(np.int32)
+        self._cols = (uniq % self.n).astype(np.int32)
+        self._dofs = dofs
+
+    def _fields(self, u, p):
+        m = self.mesh
+        ue = u[m.elements]  # (ne, 27, 3)
+        F = np.eye(3) + np.einsum("eai,eqaJ->eqiJ", ue, self.G)
+        pq = np.einsum("qb,eb->eq", self.N1, p[m.corners])
+        return F, pq
+
+    def residual(self, u, p, tangent=False):
+        """(R_u (n_nodes, 3), R_p (n_pressure,)) and, with ``tangent``, the sparse Jacobian (n, n)."""
+        m = self.mesh
+        F, pq = self._fields(u, p)
+        J = np.linalg.det(F)
+        if np.any(J <= 0):
+            raise IntegrationError("the deformation inverted an element (det F <= 0 at a Gauss point)")
+        S, CC, dS_dp, lam, _ = material_response(self.material, F, pq, self.a0, self.A1, self.A2)
+        P = np.einsum("eqiI,eqIJ->eqiJ", F, S, optimize=True)
+        w = self.wdet
+        Ru_e = np.einsum("eq,eqiJ,eqaJ->eai", w, P, self.G, optimize=True)
+        Rp_e = -np.einsum("eq,qb,eq->eb", w, self.N1, J - 1.0, optimize=True)
+        Ru = np.zeros((m.n_nodes, 3))
+        np.add.at(Ru, m.elements, Ru_e)
+        Rp = np.zeros(m.n_pressure)
+        np.add.at(Rp, m.corners, Rp_e)
+        if not tangent:
+            return Ru, Rp
+        # dP_iJ/dF_kL = delta_ik S_JL + F_iI CC_IJKL F_kK   (CC = 2 dS/dC, minor-symmetric)
+        A = np.einsum("ik,eqJL->eqiJkL", np.eye(3), S, optimize=True) \
+            + np.einsum("eqiI,eqIJKL,eqkK->eqiJkL", F, CC, F, optimize=True)
+        GA = np.einsum("eq,eqaJ,eqiJkL->eqaikL", w, self.G, A, optimize=True)
+        Kuu = np.einsum("eqaikL,eqbL->eaikb", GA, self.G, optimize=True)  # (ne, 27, 3, 3, 27)
+        Kuu = Kuu.transpose(0, 1, 2, 4, 3).reshape(-1, 81, 81)
+        # dP/dp = F dS/dp;  K_up[a i, b] = int (dP_iJ/dp) dN_a/dX_J Np_b
+        dP_dp = np.einsum("eqiI,eqIJ->eqiJ", F, dS_dp, optimize=True)
+        Kup = np.einsum("eq,eqiJ,eqaJ,qb->eaib", w, dP_dp, self.G, self.N1, optimize=True).reshape(-1, 81, 8)
+        # R_p = -int Np (J - 1):  dJ/dF_kL = J F^-T_kL
+        FiT = np.linalg.inv(F).transpose(0, 1, 3, 2)
+        Kpu = -np.einsum("eq,qb,eq,eqkL,eqaL->ebak", w, self.N1, J, FiT, self.G, optimize=True).reshape(-1, 8, 81)
+        ne = len(m.elements)
+        Ke = np.zeros((ne, 89, 89))
+        Ke[:, :81, :81] = Kuu
+        Ke[:, :81, 81:] = Kup
+        Ke[:, 81:, :81] = Kpu
+        data = np.bincount(self._slot, weights=Ke.ravel(), minlength=len(self._rows))
+        K = sps.csr_matrix((data, (self._rows, self._cols)), shape=(self.n, self.n))
+        return Ru, Rp, K
+
+    # -- boundary conditions and Newton --------------------------------------------
+    def nodes_where(self, predicate):
+        """Indices of nodes whose reference position X (n, 3) satisfies ``predicate(X)`` (a boolean array)."""
+        return np.nonzero(predicate(self.mesh.nodes))[0]
+
+    def solve(self, fixed, u0=None, p0=None, load_steps: int = 1, tol: float = 1e-9, max_newton: int = 25,
+              activation_ramp: bool = True, verbose: bool = False) -> Solution:
+        """Static equilibrium with prescribed displacements.
+
+        ``fixed``: a list of (node indices, component, value or array) prescribed u components (ramped
+        over ``load_steps`` from the start, together with the activation if ``activation_ramp``).
+        Newton with the consistent tangent and backtracking on the residual norm; converged when
+        the free residual's max norm is below ``tol`` (relative to the first step's, with an absolute floor)."""
+        m = self.mesh
+        u = np.zeros((m.n_nodes, 3)) if u0 is None else np.array(u0, dtype=float)
+        p = np.zeros(m.n_pressure) if p0 is None else np.array(p0, dtype=float)
+        dof_fixed, target = [], []
+        for nodes, comp, value in fixed:
+            nodes = np.asarray(nodes, dtype=np.int64)
+            dof_fixed.append(3 * nodes + comp)
+            target.append(np.broadcast_to(np.asarray(value, dtype=float), nodes.shape))
+        dof_fixed = np.concatenate(dof_fixed) if dof_fixed else np.zeros(0, np.int64)
+        target = np.concatenate(target) if target else np.zeros(0)
+        dof_fixed, first = np.unique(dof_fixed, return_index=True)
+        target = target[first]
+        free = np.setdiff1d(np.arange(self.n), dof_fixed)
+        start = u.ravel()[dof_fixed].copy()
+        A1_full, A2_full = self.A1.copy(), self.A2.copy()
+        history = []
+        stats = {"assembly_seconds": 0.0, "solve_seconds": 0.0, "newton_iterations": 0, "per_step": []}
+        try:
+            for step in range(1, load_steps + 1):
+                s = step / load_steps
+                if activation_ramp:
+                    self.A1, self.A2 = s * A1_full, s * A2_full
+                x = np.concatenate([u.ravel(), p])
+                x[dof_fixed] = start + s * (target - start)
+                it, r0 = 0, None
+                t0 = _time.perf_counter()
+                R, K = self._free_residual(x, free, tangent=True)
+                stats["assembly_seconds"] += _time.perf_counter() - t0
+                while True:
+                    rn = float(np.max(np.abs(R))) if R.size else 0.0
+                    history.append(rn)
+                    if r0 is None:
+                        r0 = max(rn, 1e-12)
+                    if verbose:
+                        print(f"load step {step}/{load_steps} Newton {it}: |R| = {rn:.3e}")
+                    if rn <= tol * max(r0, 1.0) or rn < 1e-14:
+                        break
+                    if it >= max_newton:
+                        raise IntegrationError(f"Newton did not converge in load step {step} "
+                                               f"(|R| = {rn:.3e} after {it} iterations)")
+                    t0 = _time.perf_counter()
+                    dx = splu(K[free][:, free].tocsc(), permc_spec="COLAMD", diag_pivot_thresh=0.1,
+                              options={"SymmetricMode": True}).solve(-R)
+                    stats["solve_seconds"] += _time.perf_counter() - t0
+                    # backtracking: the first step length that reduces |R| (the residual and tangent there are
+                    # the next iteration's, so a full step costs one assembly)
+                    lam, accepted = 1.0, None
+                    t0 = _time.perf_counter()
+                    for _ in range(8):
+                        xt = x.copy()
+                        xt[free] += lam * dx
+                        try:
+                            Rt, Kt = self._free_residual(xt, free, tangent=True)
+                            if np.max(np.abs(Rt)) < rn or lam < 0.01:
+                                accepted = (xt, Rt, Kt)
+                                break
+                        except IntegrationError:
+                            pass
+                        lam *= 0.5
+                    stats["assembly_seconds"] += _time.perf_counter() - t0
+                    if accepted is None:
+                        raise IntegrationError(f"Newton step in load step {step} inverts elements at every "
+                                               f"step length tried; use more load_steps")
+                    x, R, K = accepted
+                    it += 1
+                    stats["newton_iterations"] += 1
+                stats["per_step"].append(it)
+                u, p = x[:self.n_u].reshape(-1, 3).copy(), x[self.n_u:].copy()
+        finally:
+            self.A1, self.A2 = A1_full, A2_full
+        return Solution(u, p, history, stats)
+
+    def _free_residual(self, x, free, tangent=False):
+        out = self.residual(x[:self.n_u].reshape(-1, 3), x[self.n_u:], tangent=tangent)
+        R = np.concatenate([out[0].ravel(), out[1]])[free]
+        return (R, out[2]) if tangent else R
+
+    def quasi_static_series(self, activations, fixed, reaction_nodes, load_steps: int = 1, progress: bool = False,
+                            **options):
+        """Solve for each (A_1, A_2) of ``activations`` in turn, each from the previous solution; returns
+        (reaction forces (m, 3) on ``reaction_nodes``, the last :class:`Solution`)."""
+        import sys
+
+        show = progress and sys.stderr.isatty()
+        u = p = None
+        forces, sol = [], None
+        activations = list(activations)
+        for i, (A1, A2) in enumerate(activations):
+            self.set_activation(A1, A2)
+            sol = self.solve(fixed, u0=u, p0=p, load_steps=load_steps, activation_ramp=False, **options)
+            u, p = sol.u, sol.p
+            forces.append(self.reaction_force(u, p, reaction_nodes))
+            if show:
+                print(f"\rmechanics: {i + 1}/{len(activations)}", end="" if i + 1 < len(activations) else "\n",
+                      file=sys.stderr, flush=True)
+        return np.array(forces), sol
+
+    def write_vtu(self, path, u=None, p=None):
+        """Reference mesh with displacement, pressure (at the corner nodes, interpolated to all nodes),
+        and per-element means of the fibre stretch and active stress, for ParaView (meshio)."""
+        import meshio
+
+        m = self.mesh
+        u = np.zeros((m.n_nodes, 3)) if u is None else u
+        p = np.zeros(m.n_pressure) if p is None else p
+        F, pq = self._fields(u, p)
+        _, _, _, lam, sig = material_response(self.material, F, pq, self.a0, self.A1, self.A2)
+        # pressure at every node: Q1 interpolation at the element's 27 local node positions
+        local = np.array([[i / 2, j / 2, k / 2] for k in range(3) for j in range(3) for i in range(3)])
+        N1n, _ = tensor_basis(local, 1)
+        p_node = np.zeros(m.n_nodes)
+        p_node[m.elements] = np.einsum("ab,eb->ea", N1n, p[m.corners])
+        w = self.wdet / self.wdet.sum(axis=1, keepdims=True)
+        cells = [("hexahedron27", m.elements[:, VTK_HEX27])]
+        cell_data = {"fibre_stretch": [np.sum(w * lam, axis=1)], "fibre_stress": [np.sum(w * sig, axis=1)]}
+        if m.labels is not None:
+            cell_data["label"] = [np.asarray(m.labels)]
+        mesh = meshio.Mesh(m.nodes, cells, point_data={"displacement": u, "pressure": p_node}, cell_data=cell_data)
+        mesh.write(path)
+
+    def reaction_force(self, u, p, nodes):
+        """The vector sum of the residual (internal force) at the given constrained nodes, i.e. the
+        force the supports exert on the body there (the thesis' muscle force on a fixed face)."""
+        Ru, _ = self.residual(u, p)
+        return Ru[np.asarray(nodes)].sum(axis=0)
