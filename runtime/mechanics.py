@@ -297,6 +297,8 @@ class Mechanics:
         self.n_u = 3 * mesh.n_nodes
         self.n = self.n_u + mesh.n_pressure
         self._pattern()
+        self._loads = []  # surface pressures: (elements, basis values, d/ds, d/dt, weights * sign, value)
+        self._load_scale = 1.0
 
     def set_activation(self, A1, A2):
         ne, nq = self.wdet.shape
@@ -329,6 +331,62 @@ class Mechanics:
         pq = np.einsum("qb,eb->eq", self.N1, p[m.corners])
         return F, pq
 
+    # the six faces of the reference hexahedron: (fixed axis, its value); (s, t) are the next two axes cyclically
+    _FACES = [(0, 0.0), (0, 1.0), (1, 0.0), (1, 1.0), (2, 0.0), (2, 1.0)]
+
+    def faces_where(self, predicate):
+        """(elements, local face ids) of the element faces whose 9 nodes all satisfy ``predicate(X)``."""
+        on = predicate(self.mesh.nodes)
+        el, fid = [], []
+        for f, (axis, value) in enumerate(self._FACES):
+            idx = [i + 3 * j + 9 * k for k in range(3) for j in range(3) for i in range(3)
+                   if (i, j, k)[axis] == 2 * value]
+            hit = np.nonzero(on[self.mesh.elements[:, idx]].all(axis=1))[0]
+            el.append(hit)
+            fid.append(np.full(len(hit), f))
+        return np.concatenate(el), np.concatenate(fid)
+
+    def add_surface_pressure(self, faces, value: float):
+        """A pressure ``value`` [MPa] on element faces (from :meth:`faces_where`), acting on the deformed
+        surface against its outward normal (positive pushes into the body; eq. 3.53 with t = -p n).
+        It is a follower load, with its tangent; ramped with the load steps."""
+        elements, fids = faces
+        g, gw = _GAUSS3_X, _GAUSS3_W
+        for f in np.unique(fids):
+            axis, val = self._FACES[int(f)]
+            sa, ta = (axis + 1) % 3, (axis + 2) % 3
+            pts = np.zeros((9, 3))
+            w = np.zeros(9)
+            for q, (a, b) in enumerate([(a, b) for b in range(3) for a in range(3)]):
+                pts[q, axis], pts[q, sa], pts[q, ta] = val, g[a], g[b]
+                w[q] = gw[a] * gw[b]
+            N, dN = tensor_basis(pts, 2)
+            sign = 1.0 if val == 1.0 else -1.0
+            self._loads.append((elements[fids == f], N, dN[:, :, sa], dN[:, :, ta], sign * w, float(value)))
+
+    def _surface_loads(self, u, tangent):
+        """External-load part of R_u (added) and its (ne_loaded, 81, 81) tangent blocks by element."""
+        m = self.mesh
+        out_R = np.zeros((m.n_nodes, 3))
+        blocks = []
+        eps = np.zeros((3, 3, 3))
+        eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
+        eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
+        for elements, N, Ns, Nt, w, value in self._loads:
+            pv = value * self._load_scale
+            x = (m.nodes + u)[m.elements[elements]]  # (nf, 27, 3)
+            xs = np.einsum("qa,fai->fqi", Ns, x)
+            xt = np.einsum("qa,fai->fqi", Nt, x)
+            nda = np.cross(xs, xt)  # outward normal times the area element (with the sign in w)
+            Re = pv * np.einsum("q,qa,fqi->fai", w, N, nda)
+            np.add.at(out_R, m.elements[elements], Re)
+            if tangent:
+                # d(xs x xt)_i/du_{b m} = eps_imk Ns_b xt_k + eps_ijm xs_j Nt_b
+                K = pv * (np.einsum("q,qa,imk,fqk,qb->faibm", w, N, eps, xt, Ns, optimize=True)
+                          + np.einsum("q,qa,ijm,fqj,qb->faibm", w, N, eps, xs, Nt, optimize=True))
+                blocks.append((elements, K.reshape(len(elements), 81, 81)))
+        return out_R, blocks
+
     def residual(self, u, p, tangent=False):
         """(R_u (n_nodes, 3), R_p (n_pressure,)) and, with ``tangent``, the sparse Jacobian (n, n)."""
         m = self.mesh
@@ -345,6 +403,9 @@ class Mechanics:
         np.add.at(Ru, m.elements, Ru_e)
         Rp = np.zeros(m.n_pressure)
         np.add.at(Rp, m.corners, Rp_e)
+        if self._loads:
+            R_ext, load_blocks = self._surface_loads(u, tangent)
+            Ru += R_ext
         if not tangent:
             return Ru, Rp
         # dP_iJ/dF_kL = delta_ik S_JL + F_iI CC_IJKL F_kK   (CC = 2 dS/dC, minor-symmetric)
@@ -364,6 +425,9 @@ class Mechanics:
         Ke[:, :81, :81] = Kuu
         Ke[:, :81, 81:] = Kup
         Ke[:, 81:, :81] = Kpu
+        if self._loads:
+            for elements, Kb in load_blocks:
+                np.add.at(Ke, (elements, slice(0, 81), slice(0, 81)), Kb)
         data = np.bincount(self._slot, weights=Ke.ravel(), minlength=len(self._rows))
         K = sps.csr_matrix((data, (self._rows, self._cols)), shape=(self.n, self.n))
         return Ru, Rp, K
@@ -378,7 +442,8 @@ class Mechanics:
         """Static equilibrium with prescribed displacements.
 
         ``fixed``: a list of (node indices, component, value or array) prescribed u components (ramped
-        over ``load_steps`` from the start, together with the activation if ``activation_ramp``).
+        over ``load_steps`` from the start, with the surface pressures, and with the activation if
+        ``activation_ramp``).
         Newton with the consistent tangent and backtracking on the residual norm; converged when
         the free residual's max norm is below ``tol`` (relative to the first step's, with an absolute floor)."""
         m = self.mesh
@@ -403,6 +468,7 @@ class Mechanics:
                 s = step / load_steps
                 if activation_ramp:
                     self.A1, self.A2 = s * A1_full, s * A2_full
+                self._load_scale = s
                 x = np.concatenate([u.ravel(), p])
                 x[dof_fixed] = start + s * (target - start)
                 it, r0 = 0, None
@@ -451,6 +517,7 @@ class Mechanics:
                 u, p = x[:self.n_u].reshape(-1, 3).copy(), x[self.n_u:].copy()
         finally:
             self.A1, self.A2 = A1_full, A2_full
+            self._load_scale = 1.0
         return Solution(u, p, history, stats)
 
     def _free_residual(self, x, free, tangent=False):

@@ -312,3 +312,44 @@ def test_quasi_static_series_reuses_the_solution():
     assert forces.shape == (3, 3) and np.allclose(forces[0], 0.0, atol=1e-12)
     assert 0 < forces[1, 0] < forces[2, 0]
     assert np.max(np.abs(last.u)) > 1e-3  # varying A_2 along the fibres does deform the block
+
+
+def test_uniform_pressure_on_every_face_is_hydrostatic():
+    """Incompressible cube under pressure p_a on all faces: no deformation, p = 2 c1 + 4 c2 + p_a."""
+    m = Mechanics(box_mesh(shape=(1, 1, 1)), MAT, fibre=(1, 0, 0))
+    m.add_surface_pressure(m.faces_where(lambda X: np.isclose(X, 0).any(1) | np.isclose(X, 1).any(1)), 0.7)
+    f = _faces(m)
+    corner = m.nodes_where(lambda X: np.all(X < 1e-9, axis=1))
+    sol = m.solve([(corner, 0, 0.0), (corner, 1, 0.0), (corner, 2, 0.0), (f["y0"], 0, 0.0), (f["z0"], 0, 0.0),
+                   (f["z0"], 1, 0.0)], load_steps=1)
+    assert np.max(np.abs(sol.u)) < 1e-10
+    assert np.allclose(sol.p, 2 * MAT.c1 + 4 * MAT.c2 + 0.7, rtol=1e-10)
+
+
+@pytest.mark.parametrize("p_applied", [-4.0, 3.0])
+def test_follower_pressure_on_one_face_matches_the_closed_form(p_applied):
+    """A negative pressure (a pull) or a push on the x = 1 face: Cauchy sigma_11 = lambda^2 S11 = -p_applied."""
+    m = Mechanics(box_mesh(shape=(2, 2, 2)), MAT, fibre=(1, 0, 0))
+    m.add_surface_pressure(m.faces_where(lambda X: X[:, 0] > 1 - 1e-9), p_applied)
+    f = _faces(m)
+    sol = m.solve([(f["x0"], 0, 0.0), (f["y0"], 1, 0.0), (f["z0"], 2, 0.0)], load_steps=4)
+    lam = brentq(lambda l: l**2 * _uniaxial_exact(MAT, l)[1] + p_applied, 0.3, 3.0)
+    assert np.isclose(1 + sol.u[np.argmax(m.mesh.nodes[:, 0]), 0], lam, rtol=1e-9)
+    assert np.max(np.abs(sol.u - m.mesh.nodes * np.array([lam - 1, lam**-0.5 - 1, lam**-0.5 - 1]))) < 1e-9
+
+
+def test_tangent_taylor_test_with_a_follower_pressure():
+    mesh = box_mesh(shape=(2, 1, 1), size=(2.0, 1.0, 1.0), mapping=_distort)
+    m = _activated(mesh)
+    m.add_surface_pressure(m.faces_where(lambda X: X[:, 1] > 1 - 1e-9), 0.8)
+    m.add_surface_pressure(m.faces_where(lambda X: X[:, 0] < 1e-9), -0.3)
+    u, p = _random_state(m, scale=0.03)
+    Ru, Rp, K = m.residual(u, p, tangent=True)
+    R0 = np.concatenate([Ru.ravel(), Rp])
+    d = np.random.default_rng(12).standard_normal(m.n)
+    errs, eps = [], [1e-2 / 2**k for k in range(5)]
+    for e in eps:
+        x = np.concatenate([u.ravel(), p]) + e * d
+        R = np.concatenate([a.ravel() for a in m.residual(x[:m.n_u].reshape(-1, 3), x[m.n_u:])])
+        errs.append(np.linalg.norm(R - R0 - e * (K @ d)))
+    assert abs(np.polyfit(np.log(eps), np.log(errs), 1)[0] - 2.0) < 0.1, errs
