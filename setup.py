@@ -45,7 +45,7 @@ class BuildKernels(build_ext):
     def run(self):
         from Cython.Build import cythonize
 
-        from build_hooks.bundled import generate_bundled, load_codegen
+        from build_hooks.bundled import generate_bundled, generate_material, load_codegen
 
         codegen = load_codegen()
         gen_dir = os.path.join(os.path.abspath(self.build_temp), "myoforge-generated")
@@ -57,6 +57,13 @@ class BuildKernels(build_ext):
                 extra_compile_args=list(codegen.build.kernel_cflags()),
                 libraries=["mvec", "m"],
             ))
+        # the mechanics' constitutive law, derived with sympy and printed by our generator
+        mat_c = generate_material(os.path.join(gen_dir, "material"))
+        mat_dir = os.path.dirname(mat_c)
+        exts.append(Extension(
+            "myoforge.runtime._material", ["runtime/_material.pyx", mat_c],
+            include_dirs=[mat_dir], extra_compile_args=["-O2"],
+        ))
         exts.append(Extension(
             "myoforge.runtime._batch", ["runtime/_batch.pyx", "runtime/batch_solver.c"],
             include_dirs=["runtime"], extra_compile_args=["-O2"],
@@ -70,6 +77,9 @@ class BuildKernels(build_ext):
             ext._full_name = self.get_ext_fullname(ext.name)
             ext._links_to_dynamic = False
             ext._needs_stub = False
+            # cythonize drops ``optional``: the generated material kernel may fail to build (the mechanics then
+            # uses its NumPy law); the kernels and integrators may not
+            ext.optional = ext.name == "myoforge.runtime._material"
             self.ext_map[ext._full_name] = ext
             self.ext_map[ext._full_name.split(".")[-1]] = ext
         super().run()

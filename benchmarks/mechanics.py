@@ -3,11 +3,12 @@
     python3 benchmarks/mechanics.py            # 4x4x8 and 8x8x16 elements
 
 A box (fibres along its long axis x, both x-faces fixed: isometric) with A_2
-varying across it (0.5 to 1 of A2_max, so the deformation is not trivial) and
+varying along it (0.5 to 1 of A2_max, so the deformation is not trivial) and
 A_1 = 40 uM, in 2 load steps.  Printed per mesh: unknowns, Newton iterations
 per load step, and the time per Newton iteration split into assembly
-(residual + consistent tangent, NumPy) and the sparse direct solve (SciPy
-SuperLU, COLAMD).  One core (the script pins itself to CPU 0 where it can).
+(residual + consistent tangent: the law's S and tangent from the generated C
+kernel where built, contractions in NumPy) and the sparse direct solve (SciPy
+SuperLU, COLAMD); then one assembly with each implementation of the law.  One core (the script pins itself to CPU 0 where it can).
 Target in issue 6: <= 10 s per Newton iteration for 8x8x16 (~30k unknowns).
 """
 from __future__ import annotations
@@ -23,6 +24,9 @@ import numpy as np  # noqa: E402
 from myoforge.runtime.mechanics import Mechanics, MuscleMaterial, box_mesh  # noqa: E402
 
 MAT = MuscleMaterial(c1=0.02, c2=0.03, A2_max=1.0)  # MPa; the thesis gives no c1, c2: illustrative values
+
+
+timings = []
 
 
 def case(shape):
@@ -45,6 +49,18 @@ def case(shape):
     its = st["newton_iterations"]
     assembled = its + len(st["per_step"])  # one assembly per iteration plus one per load step's start
     force = m.reaction_force(sol.u, sol.p, ends[1])
+    # one assembly at the solution with each implementation of the law, for the ratio
+    per = {}
+    for backend in ("numpy", "c"):
+        m.backend = backend
+        try:
+            t0 = time.perf_counter()
+            m.residual(sol.u, sol.p, tangent=True)
+            per[backend] = time.perf_counter() - t0
+        except ValueError:
+            per[backend] = float("nan")
+    m.backend = "auto"
+    timings.append((shape, per))
     a, sv = st["assembly_seconds"] / assembled, st["solve_seconds"] / max(its, 1)
     print(f"| {shape[0]}x{shape[1]}x{shape[2]} | {m.n} | {st['per_step']} | {a:.2f} | {sv:.2f} | {a + sv:.2f} | "
           f"{wall:.1f} | {setup:.2f} | {force[0]:.4f} |", flush=True)
@@ -60,6 +76,10 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|")
     for shape in ((4, 4, 8), (8, 8, 16)):
         case(shape)
+    print()
+    print("one assembly (residual + tangent) at the solution, by implementation of the law:")
+    for shape, per in timings:
+        print(f"  {shape[0]}x{shape[1]}x{shape[2]}: NumPy law {per['numpy']:.3f} s, generated C law {per['c']:.3f} s")
 
 
 if __name__ == "__main__":

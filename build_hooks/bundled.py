@@ -56,3 +56,23 @@ def generate_bundled(out_dir: Path) -> list[tuple[str, list[str]]]:
             stamp.write_text(key)
         out.append((f"myoforge.models.{name}", [str(folder / f"{name}.pyx"), str(folder / f"{name}_kernel.c")]))
     return out
+
+
+def generate_material(out_dir) -> str:
+    """Write the mechanics' material kernel (codegen/material.py) into ``out_dir``; return the .c path."""
+    import hashlib
+    import importlib
+
+    load_codegen()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    c_file, stamp = out_dir / "material_thesis.c", out_dir / "stamp.txt"
+    digest = hashlib.sha256(b"".join((ROOT / f).read_bytes() for f in
+                                     ("codegen/material.py", "codegen/printers/c.py"))).hexdigest()
+    if not (c_file.exists() and stamp.exists() and stamp.read_text() == digest):
+        print("myoforge build hook: generating the mechanics material kernel", flush=True)
+        src, header = importlib.import_module("myoforge.codegen.material").material_c_source("thesis")
+        (out_dir / "material_thesis.h").write_text(header)
+        c_file.write_text(src)
+        stamp.write_text(digest)
+    return str(c_file)

@@ -20,7 +20,8 @@ from pathlib import Path
 import libcellml
 
 from .errors import CellMLError, Issue, UnsupportedModelError
-from .xmlscan import CELLML_NAMESPACES, _namespace, _read_text, _xml_root, locate_math_issues, scan_imports
+from .xmlscan import (CELLML_NAMESPACES, _namespace, _read_text, _xml_root, locate_math_issues, math_structure_issues,
+                      scan_imports)
 
 
 @dataclass
@@ -147,6 +148,15 @@ def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
             "<model> in a CellML 1.0, 1.1 or 2.0 namespace)"
         )
     imported = scan_imports(path)
+    if "<![CDATA[" in re.sub(r"<!--.*?-->", "", text, flags=re.S):
+        line = text.count("\n", 0, text.index("<![CDATA[")) + 1
+        raise CellMLError(f"{path}:{line}: a CDATA section: libcellml 0.7 aborts on CDATA, so myoforge does not "
+                          "pass it on; without --strict it is rewritten as the same, escaped, character data")
+    bad_math = math_structure_issues(text, str(path))
+    for imp in imported:
+        bad_math += math_structure_issues(_read_text(imp), str(imp))
+    if bad_math:
+        raise CellMLError(f"{path}: malformed MathML", bad_math)
     parser = libcellml.Parser(False)
     model = parser.parseModel(text)
     issues = [i for i in _collect(parser, str(path)) if i.level != "message"]

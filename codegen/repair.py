@@ -24,6 +24,10 @@ line.  None changes the model's mathematics:
 ``units``
     well-known non-SI unit names the file uses but does not define (minute,
     hour, day; celsius, standard in CellML 1.0 only) get a definition.
+``cdata``
+    a CDATA section (``<![CDATA[a<b]]>``) is rewritten as the same character
+    data, escaped (``a&lt;b``): identical XML content, and libcellml 0.7
+    aborts the process on CDATA.
 
 """
 from __future__ import annotations
@@ -100,6 +104,14 @@ class _Repairer:
         return "".join(out)
 
     # -- the repairs ------------------------------------------------------
+    def cdata(self):
+        no_comments = re.sub(r"<!--.*?-->", lambda m: re.sub(r"[^\n]", " ", m.group(0)), self.text, flags=re.S)
+        for m in re.finditer(r"<!\[CDATA\[(.*?)\]\]>", no_comments, flags=re.S):
+            body = self.text[m.start(1):m.end(1)]
+            new = body.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+            self.edit(m.start(), m.end(), new, m.start(), "cdata",
+                      "CDATA section written as the same, escaped, character data")
+
     def e_notation(self):
         for m in re.finditer(r"<cn\b([^>]*)>\s*([-+]?(?:\d+\.?\d*|\.\d+))[eE]([-+]?\d+)\s*</cn>", self.masked):
             attrs = m.group(1)
@@ -219,4 +231,5 @@ def repair(text: str, file: str) -> tuple[str, list[Issue]]:
     r.time_initial_values()
     r.partialdiff()
     r.units()
+    r.cdata()
     return r.result(), r.issues

@@ -180,3 +180,36 @@ def locate_math_issues(issues: list, text: str) -> list:
         else:
             out.append(issue)
     return out
+
+
+def math_structure_issues(text: str, file: str) -> list:
+    """Top-level children of <math> that are not equations (``<apply><eq/>...``).
+
+    CellML requires every top-level MathML element of a math block to be an
+    equation; libcellml's validator lets some others through and its analyser
+    then crashes the process (a stray ``<ci>`` in <math> segfaults libcellml
+    0.7), so this is checked first.  ``semantics`` wrappers are looked into."""
+    try:
+        nodes = _math_elements(text)
+    except Exception:  # noqa: BLE001 - malformed XML is reported by the XML parse itself
+        return []
+    out = []
+
+    def check(parent):
+        for child in parent.children:
+            if child.tag in ("semantics",):
+                check(child)
+                continue
+            if child.tag in ("annotation", "annotation-xml"):
+                continue
+            first = child.children[0].tag if child.children else None
+            if child.tag != "apply" or first != "eq":
+                what = f"<{child.tag}>" + (f" starting with <{first}>" if child.tag == "apply" else "")
+                out.append(Issue("error", f"a top-level element of <math> must be an equation "
+                                          f"(<apply><eq/>...), found {what}", file, child.component, None,
+                                 child.line))
+
+    for node in nodes:
+        if node.tag == "math":
+            check(node)
+    return out

@@ -22,9 +22,12 @@ lambda = |F a0| the fibre stretch (the fibre term is J F^-1 (sigma_f a a) F^-T
 with a = F a0/lambda, eqs. 3.46-3.47).  Units: mm, N, MPa (N/mm^2); A_1, A_2
 in micromolar.
 
-This module is the NumPy implementation (vectorised over all elements and
-quadrature points); the generated-C hot path the issue asks for is not
-written yet.
+The law's S and CC = 2 dS/dC at all Gauss points come from a C kernel that
+codegen/material.py derives from the symbolic law with sympy (the tangent is
+sympy's derivative) and prints with our generator; the package build
+compiles it (``myoforge.runtime._material``).  A hand-written NumPy version
+of the same law is the fallback and the tests' cross-check.  The element
+contractions and assembly are vectorised NumPy (BLAS through einsum).
 """
 from __future__ import annotations
 
@@ -210,10 +213,57 @@ def _inv3(M):
     return np.linalg.inv(M)
 
 
-def material_response(mat: MuscleMaterial, F, p, a0, A1, A2):
-    """S (..., 3, 3), the tangent CC = 2 dS/dC (..., 3, 3, 3, 3), dS/dp (..., 3, 3), and the fibre stretch.
+_VOIGT = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (0, 2))
+_V_INDEX = np.array([[0, 3, 5], [3, 1, 4], [5, 4, 2]])
 
-    Arrays broadcast over leading axes (elements, quadrature points)."""
+
+def generated_kernel():
+    """The sympy-derived C kernel of the law (``myoforge.runtime._material``), or None if it was not built."""
+    try:
+        from . import _material
+    except ImportError:
+        return None
+    return _material
+
+
+def material_response(mat: MuscleMaterial, F, p, a0, A1, A2, backend: str = "auto"):
+    """S (..., 3, 3), the tangent CC = 2 dS/dC (..., 3, 3, 3, 3), dS/dp (..., 3, 3), fibre stretch and stress.
+
+    Arrays broadcast over leading axes (elements, quadrature points).  ``backend``: ``"c"`` (the kernel
+    generated from the symbolic law by codegen/material.py at package build), ``"numpy"`` (the same law
+    written out by hand, below) or ``"auto"`` (C where built)."""
+    if backend not in ("auto", "c", "numpy"):
+        raise ValueError(f"backend must be auto, c or numpy, got {backend!r}")
+    kern = generated_kernel() if backend != "numpy" else None
+    if backend == "c" and kern is None:
+        raise ValueError("the generated material kernel (myoforge.runtime._material) was not built")
+    if kern is not None:
+        return _material_c(kern, mat, F, p, a0, A1, A2)
+    return _material_numpy(mat, F, p, a0, A1, A2)
+
+
+def _material_c(kern, mat, F, p, a0, A1, A2):
+    shape = np.broadcast_shapes(F.shape[:-2], np.shape(p), a0.shape[:-1], np.shape(A1), np.shape(A2))
+    F = np.broadcast_to(F, shape + (3, 3))
+    C = np.einsum("...kI,...kJ->...IJ", F, F)
+    C6 = np.ascontiguousarray(np.stack([C[..., i, j] for i, j in _VOIGT], -1).reshape(-1, 6))
+    flat = lambda a: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), shape).ravel())  # noqa: E731
+    prm = np.array([mat.c1, mat.c2, mat.sigma_passive, mat.sigma_active, mat.lambda_ofl, mat.A2_max,
+                    mat.crossbridges_total])
+    a = np.ascontiguousarray(np.broadcast_to(a0, shape + (3,)).reshape(-1, 3))
+    S6, CC6 = kern.thesis(C6, flat(p), a, flat(A1), flat(A2), prm)
+    S = S6[:, _V_INDEX].reshape(shape + (3, 3))
+    CC = CC6[:, _V_INDEX][:, :, :, _V_INDEX].reshape(shape + (3, 3, 3, 3))
+    J = np.linalg.det(F)
+    Ci = np.linalg.inv(C)
+    lam = np.sqrt(np.einsum("...I,...IJ,...J->...", a0, C, a0))
+    fp, _ = f_passive(lam, mat.lambda_ofl)
+    fa, _ = f_active(lam, mat.lambda_ofl)
+    sig = (A1 + A2) / mat.crossbridges_total * mat.sigma_passive * fp + A2 / mat.A2_max * mat.sigma_active * fa
+    return S, CC, -J[..., None, None] * Ci, lam, sig
+
+
+def _material_numpy(mat: MuscleMaterial, F, p, a0, A1, A2):
     I = np.eye(3)
     C = np.einsum("...kI,...kJ->...IJ", F, F)
     Ci = _inv3(C)
@@ -265,9 +315,10 @@ class Mechanics:
     thesis); normalised here.  A_1 and A_2 are (ne, nq) arrays (or
     scalars) set with :meth:`set_activation`."""
 
-    def __init__(self, mesh: HexMesh, material: MuscleMaterial, fibre="xi1"):
+    def __init__(self, mesh: HexMesh, material: MuscleMaterial, fibre="xi1", backend: str = "auto"):
         self.mesh = mesh
         self.material = material
+        self.backend = backend
         pts, w = gauss_points()
         self.N2, dN2 = tensor_basis(pts, 2)
         self.N1, _ = tensor_basis(pts, 1)
@@ -394,7 +445,7 @@ class Mechanics:
         J = np.linalg.det(F)
         if np.any(J <= 0):
             raise IntegrationError("the deformation inverted an element (det F <= 0 at a Gauss point)")
-        S, CC, dS_dp, lam, _ = material_response(self.material, F, pq, self.a0, self.A1, self.A2)
+        S, CC, dS_dp, lam, _ = material_response(self.material, F, pq, self.a0, self.A1, self.A2, self.backend)
         P = np.einsum("eqiI,eqIJ->eqiJ", F, S, optimize=True)
         w = self.wdet
         Ru_e = np.einsum("eq,eqiJ,eqaJ->eai", w, P, self.G, optimize=True)
@@ -547,7 +598,8 @@ class Mechanics:
 
     def write_vtu(self, path, u=None, p=None):
         """Reference mesh with displacement, pressure (at the corner nodes, interpolated to all nodes),
-        and per-element means of the fibre stretch and active stress, for ParaView (meshio)."""
+        and per-element means of the fibre stretch, the fibre Cauchy stress sigma_f and its active part,
+        for ParaView (meshio)."""
         import meshio
 
         m = self.mesh
@@ -562,7 +614,10 @@ class Mechanics:
         p_node[m.elements] = np.einsum("ab,eb->ea", N1n, p[m.corners])
         w = self.wdet / self.wdet.sum(axis=1, keepdims=True)
         cells = [("hexahedron27", m.elements[:, VTK_HEX27])]
-        cell_data = {"fibre_stretch": [np.sum(w * lam, axis=1)], "fibre_stress": [np.sum(w * sig, axis=1)]}
+        mat = self.material
+        active = self.A2 / mat.A2_max * mat.sigma_active * f_active(lam, mat.lambda_ofl)[0]
+        cell_data = {"fibre_stretch": [np.sum(w * lam, axis=1)], "fibre_stress": [np.sum(w * sig, axis=1)],
+                     "active_stress": [np.sum(w * active, axis=1)]}
         if m.labels is not None:
             cell_data["label"] = [np.asarray(m.labels)]
         mesh = meshio.Mesh(m.nodes, cells, point_data={"displacement": u, "pressure": p_node}, cell_data=cell_data)

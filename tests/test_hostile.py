@@ -22,6 +22,12 @@ MALFORMED = {
     "empty cn": (BASE.replace('<cn cellml:units="mV">55</cn>', '<cn cellml:units="mV"></cn>', 1), "'cn' element", 32),
     "wrong arity": (BASE.replace('<apply><eq/><ci>i_K</ci>', '<apply><eq/><ci>i_K</ci><ci>V</ci>', 1),
                     "'eq' element without exactly two", 29),
+    # libcellml 0.7's validator passes this and its analyser then segfaults (found by the fuzz test)
+    "stray top-level ci": (BASE.replace('<apply><eq/><ci>alpha_n</ci>', '<ci>V</ci> <apply><eq/><ci>alpha_n</ci>', 1),
+                           "must be an equation (<apply><eq/>...), found <ci>", 30),
+    "top-level apply without eq": (BASE.replace('<apply><eq/><ci>alpha_n</ci>',
+                                                '<apply><plus/><ci>V</ci><ci>V</ci></apply><apply><eq/><ci>alpha_n</ci>', 1),
+                                   "found <apply> starting with <plus>", 30),
 }
 
 

@@ -197,7 +197,13 @@ def _random_F(rng, n):
     return F
 
 
-def test_material_tangent_against_finite_differences():
+BACKENDS = ["numpy", pytest.param("c", marks=pytest.mark.skipif(
+    __import__("myoforge.runtime.mechanics", fromlist=["generated_kernel"]).generated_kernel() is None,
+    reason="the generated material kernel was not built"))]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_material_tangent_against_finite_differences(backend):
     """2 dS/dC against central differences of S in F (dC = F^T dF + dF^T F), passive, active, pressure terms on."""
     from myoforge.runtime.mechanics import material_response
 
@@ -208,11 +214,11 @@ def test_material_tangent_against_finite_differences():
     a0 /= np.linalg.norm(a0, axis=1, keepdims=True)
     p, A1, A2 = rng.uniform(-1, 1, n), rng.uniform(0, 80, n), rng.uniform(0, 1, n)
     weak = MuscleMaterial(c1=0.02, c2=0.03, A2_max=1.0)  # so the fibre terms dominate
-    S, CC, dS_dp, lam, _ = material_response(weak, F, p, a0, A1, A2)
+    S, CC, dS_dp, lam, _ = material_response(weak, F, p, a0, A1, A2, backend)
     dF = rng.standard_normal((n, 3, 3))
     h = 1e-6
-    Sp = material_response(weak, F + h * dF, p, a0, A1, A2)[0]
-    Sm = material_response(weak, F - h * dF, p, a0, A1, A2)[0]
+    Sp = material_response(weak, F + h * dF, p, a0, A1, A2, backend)[0]
+    Sm = material_response(weak, F - h * dF, p, a0, A1, A2, backend)[0]
     dC = np.einsum("nkI,nkJ->nIJ", F, dF) + np.einsum("nkI,nkJ->nIJ", dF, F)
     pred = 0.5 * np.einsum("nIJKL,nKL->nIJ", CC, dC)
     num = (Sp - Sm) / (2 * h)
@@ -220,10 +226,11 @@ def test_material_tangent_against_finite_differences():
     ok = (np.abs(lam - 1.0) > 1e-3) & (np.abs(lam - 1.4) > 1e-3) & (np.abs(lam - 0.84) > 1e-3) & (np.abs(lam - 1.96) > 1e-3)
     assert ok.sum() > 150
     assert np.allclose(pred[ok], num[ok], rtol=1e-6, atol=1e-8 * np.abs(num).max())
-    assert np.allclose(dS_dp, (material_response(weak, F, p + h, a0, A1, A2)[0] - S) / h, atol=1e-6)
+    assert np.allclose(dS_dp, (material_response(weak, F, p + h, a0, A1, A2, backend)[0] - S) / h, atol=1e-6)
 
 
-def test_stress_against_the_energy_and_the_cauchy_definition():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_stress_against_the_energy_and_the_cauchy_definition(backend):
     """S_iso = 2 dW/dC (W = c1 (I1-3) + c2 (I2-3)) by differences; the fibre part equals J F^-1 (sigma_f a a) F^-T."""
     from myoforge.runtime.mechanics import material_response
 
@@ -232,7 +239,7 @@ def test_stress_against_the_energy_and_the_cauchy_definition():
     F = _random_F(rng, n)
     a0 = np.tile([1.0, 0.0, 0.0], (n, 1))
     zero = np.zeros(n)
-    S_iso = material_response(MAT, F, zero, a0, zero, zero)[0]
+    S_iso = material_response(MAT, F, zero, a0, zero, zero, backend)[0]
 
     def W(C):
         I1 = np.trace(C, axis1=1, axis2=2)
@@ -249,7 +256,7 @@ def test_stress_against_the_energy_and_the_cauchy_definition():
             num[:, I, Jj] = (W(C + h * E) - W(C - h * E)) / (2 * h) * (1.0 if I == Jj else 1.0)
     assert np.allclose(S_iso, 2 * num, rtol=1e-7, atol=1e-7)
     A1, A2 = np.full(n, 40.0), np.full(n, 0.7)
-    S_all, _, _, lam, sig = material_response(MAT, F, zero, a0, A1, A2)
+    S_all, _, _, lam, sig = material_response(MAT, F, zero, a0, A1, A2, backend)
     a = np.einsum("nij,nj->ni", F, a0) / lam[:, None]
     Finv = np.linalg.inv(F)
     J = np.linalg.det(F)
@@ -276,6 +283,7 @@ def test_vtu_round_trip_and_a_read_mesh_solves(tmp_path):
 
     d = meshio.read(path)
     assert np.allclose(d.point_data["displacement"], 0.1 * mesh.nodes) and np.allclose(d.point_data["pressure"], 1.0)
+    assert set(d.cell_data) >= {"fibre_stretch", "fibre_stress", "active_stress", "label"}
 
 
 def test_read_mesh_errors(tmp_path):
@@ -353,3 +361,26 @@ def test_tangent_taylor_test_with_a_follower_pressure():
         R = np.concatenate([a.ravel() for a in m.residual(x[:m.n_u].reshape(-1, 3), x[m.n_u:])])
         errs.append(np.linalg.norm(R - R0 - e * (K @ d)))
     assert abs(np.polyfit(np.log(eps), np.log(errs), 1)[0] - 2.0) < 0.1, errs
+
+
+def test_generated_kernel_equals_the_hand_written_law():
+    """codegen/material.py's sympy-derived C kernel against the NumPy formulas, on states in every branch."""
+    from myoforge.runtime.mechanics import generated_kernel, material_response
+
+    if generated_kernel() is None:
+        pytest.skip("the generated material kernel was not built")
+    rng = np.random.default_rng(9)
+    n = 500
+    F = np.eye(3) + 0.25 * rng.standard_normal((n, 3, 3))
+    F[:, 0, 0] += rng.uniform(-0.3, 0.9, n)
+    F = F[np.linalg.det(F) > 0.1]
+    n = len(F)
+    a0 = rng.standard_normal((n, 3))
+    a0 /= np.linalg.norm(a0, axis=1, keepdims=True)
+    args = (rng.uniform(-1, 1, n), a0, rng.uniform(0, 100, n), rng.uniform(0, 1.5, n))
+    c = material_response(MAT, F, *args, backend="c")
+    py = material_response(MAT, F, *args, backend="numpy")
+    lam = c[3]
+    assert (lam < 0.84).any() and ((lam > 1) & (lam < 1.4)).any() and (lam > 1.4).any()
+    for a, b in zip(c, py):
+        assert np.allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())

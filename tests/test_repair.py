@@ -14,7 +14,8 @@ HEAD = '<?xml version="1.0"?>\n<model xmlns="http://www.cellml.org/cellml/1.0#" 
 MATHNS = 'xmlns="http://www.w3.org/1998/Math/MathML" xmlns:cellml="http://www.cellml.org/cellml/1.0#"'
 
 
-def _decay(tmp_path, *, t_attrs='', k_value='0.5', units='second', math_attrs='', diff='diff', extra=''):
+def _decay(tmp_path, *, t_attrs='', k_value='0.5', units='second', math_attrs='', diff='diff', extra='',
+           k_ci='<ci>k</ci>'):
     """dx/dt = -k x in one component, with the defect under test spliced in."""
     text = (HEAD + extra +
             f'<component name="c">\n'
@@ -23,7 +24,7 @@ def _decay(tmp_path, *, t_attrs='', k_value='0.5', units='second', math_attrs=''
             f'  <variable name="k" units="per_s" initial_value="{k_value}"/>\n'
             f'  <math {MATHNS}{math_attrs}>\n'
             f'    <apply><eq/><apply><{diff}/><bvar><ci>t</ci></bvar><ci>x</ci></apply>\n'
-            f'      <apply><times/><apply><minus/><ci>k</ci></apply><ci>x</ci></apply></apply>\n'
+            f'      <apply><times/><apply><minus/>{k_ci}</apply><ci>x</ci></apply></apply>\n'
             f'  </math>\n</component>\n'
             '<units name="per_s"><unit units="second" exponent="-1"/></units>\n</model>\n')
     f = tmp_path / "m.cellml"
@@ -38,6 +39,8 @@ CASES = {
     "invalid-id": ({"math_attrs": ' id="1"'}, "id '1' is not an XML name; now 'id_1'"),
     "partialdiff": ({"diff": "partialdiff"}, "partialdiff with one bvar"),
     "units": ({"units": "minute", "extra": ""}, "units 'minute' used but not defined; defined as 60 second"),
+    # libcellml 0.7 aborts the whole process on a CDATA section (found by the fuzz test)
+    "cdata": ({"k_ci": "<ci><![CDATA[k]]></ci>"}, "CDATA section written as the same, escaped, character data"),
 }
 
 
