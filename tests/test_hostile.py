@@ -133,8 +133,10 @@ def mutated(draw):
     return text
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow,
-                                                                  HealthCheck.function_scoped_fixture])
+# derandomize: CI runs the same 120 examples every time (a failure reproduces); tests/fuzz_front_end.py
+# explores further, one process per input, so a crash in libcellml is caught and its input kept
+@settings(max_examples=120, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(text=mutated())
 def test_fuzzed_front_end_raises_only_our_errors(tmp_path, text):
     """Parse, repair, analyse, lift and print a mutated model: it either works or raises a
