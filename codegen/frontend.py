@@ -148,8 +148,10 @@ def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
             "<model> in a CellML 1.0, 1.1 or 2.0 namespace)"
         )
     imported = scan_imports(path)
-    if "<![CDATA[" in re.sub(r"<!--.*?-->", "", text, flags=re.S):
-        line = text.count("\n", 0, text.index("<![CDATA[")) + 1
+    from .repair import first_cdata
+
+    line = first_cdata(text)
+    if line is not None:
         raise CellMLError(f"{path}:{line}: a CDATA section: libcellml 0.7 aborts on CDATA, so myoforge does not "
                           "pass it on; without --strict it is rewritten as the same, escaped, character data")
     bad_math = math_structure_issues(text, str(path))

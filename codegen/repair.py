@@ -68,12 +68,18 @@ class _Edit:
     text: str
 
 
-def _mask_comments(text: str) -> str:
-    """The text with comments and CDATA blanked (same length, newlines kept), for searching."""
+def _mask_comments(text: str, cdata: bool = True) -> str:
+    """The text with comments (and CDATA, unless ``cdata`` is False) blanked (same length, newlines kept)."""
     def blank(m):
         return re.sub(r"[^\n]", " ", m.group(0))
     text = re.sub(r"<!--.*?-->", blank, text, flags=re.S)
-    return re.sub(r"<!\[CDATA\[.*?\]\]>", blank, text, flags=re.S)
+    return re.sub(r"<!\[CDATA\[.*?\]\]>", blank, text, flags=re.S) if cdata else text
+
+
+def first_cdata(text: str) -> int | None:
+    """The line of the first CDATA section outside comments, or None."""
+    i = _mask_comments(text, cdata=False).find("<![CDATA[")
+    return None if i < 0 else text.count("\n", 0, i) + 1
 
 
 class _Repairer:
@@ -105,8 +111,7 @@ class _Repairer:
 
     # -- the repairs ------------------------------------------------------
     def cdata(self):
-        no_comments = re.sub(r"<!--.*?-->", lambda m: re.sub(r"[^\n]", " ", m.group(0)), self.text, flags=re.S)
-        for m in re.finditer(r"<!\[CDATA\[(.*?)\]\]>", no_comments, flags=re.S):
+        for m in re.finditer(r"<!\[CDATA\[(.*?)\]\]>", _mask_comments(self.text, cdata=False), flags=re.S):
             body = self.text[m.start(1):m.end(1)]
             new = body.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
             self.edit(m.start(), m.end(), new, m.start(), "cdata",

@@ -26,7 +26,7 @@
 
 typedef struct {
     int nb;                 /* cells in this block */
-    double *y0, *z, *z1, *base, *f, *d, *w, *jv, *lu, *p, *u, *gam;
+    double *y0, *z, *z1, *base, *f, *d, *w, *save, *jv, *lu, *p, *u, *gam;
 } mf_block;
 
 static size_t atleast1(int v) { return v > 0 ? (size_t)v : 1; }
@@ -34,7 +34,7 @@ static size_t atleast1(int v) { return v > 0 ? (size_t)v : 1; }
 static int block_alloc(mf_block *b, const mf_batch_kernel *k, int cap)
 {
     size_t ns = (size_t)k->ns * cap;
-    size_t total = 7 * ns + (atleast1(k->nnz) + atleast1(k->lunnz) + atleast1(k->np) + atleast1(k->ni) + 1) * cap;
+    size_t total = 8 * ns + (atleast1(k->nnz) + atleast1(k->lunnz) + atleast1(k->np) + atleast1(k->ni) + 1) * cap;
     double *m = malloc(total * sizeof(double));
     if (!m) return -1;
     b->y0 = m; m += ns;
@@ -44,6 +44,7 @@ static int block_alloc(mf_block *b, const mf_batch_kernel *k, int cap)
     b->f = m; m += ns;
     b->d = m; m += ns;
     b->w = m; m += ns;
+    b->save = m; m += ns;
     b->jv = m; m += atleast1(k->nnz) * cap;
     b->lu = m; m += atleast1(k->lunnz) * cap;
     b->p = m; m += atleast1(k->np) * cap;
@@ -194,7 +195,8 @@ static int advance(const mf_batch_kernel *k, const mf_implicit_opts *o, mf_block
                    double h, int depth, long *stats, double *t_fail, int *bad)
 {
     const size_t m = (size_t)k->ns * b->nb;
-    double *save = malloc(m * sizeof(double));
+    /* the block's own buffer for a full step; deeper (halved) levels need their own */
+    double *save = depth == 0 ? b->save : malloc(m * sizeof(double));
     if (!save) return -1;
     memcpy(save, b->y0, m * sizeof(double));
     int rc = step(k, o, b, mem, t, h, stats, bad);
@@ -208,7 +210,7 @@ static int advance(const mf_batch_kernel *k, const mf_implicit_opts *o, mf_block
             *t_fail = t;
         }
     }
-    free(save);
+    if (depth > 0) free(save);
     return rc;
 }
 

@@ -343,6 +343,8 @@ class Fibre:
         (ld, le) = self.L
         # phi_e gauge: pin node 0, then shift to zero mean (L is singular with no-flux ends)
         self._Lr = _SPDTridiagonal(ld[1:].copy(), le[1:].copy(), self.solver)
+        w = tridiag_matvec(*self.M0, np.ones(self.n))  # int phi_M: the mean is w . phi / length
+        self._mean_weights = w / w.sum()
 
     def diffusion_step(self, V_hat, phi_e, implicit_euler: bool = False):
         """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n (``implicit_euler``: theta = 1 for this step)."""
@@ -362,8 +364,7 @@ class Fibre:
             b -= tridiag_matvec(*self.M0, i_e)
         phi = np.zeros(self.n)
         phi[1:] = self._Lr.solve(b[1:])
-        w = tridiag_matvec(*self.M0, np.ones(self.n))
-        return phi - np.dot(w, phi) / w.sum()
+        return phi - np.dot(self._mean_weights, phi)
 
     # -- reaction -----------------------------------------------------------
     def _make_stepper(self):

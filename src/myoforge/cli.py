@@ -88,6 +88,17 @@ def _load_kernel(model: str, roles, strict=False, parameter_file=None):
     return Kernel(compile_model(model, *roles, strict=strict, parameter_file=parameter_file))
 
 
+def _write_outputs(args, save, plot) -> int:
+    """``--save`` and ``--plot`` of the simulate commands: ``save(path)``, ``plot(path)``."""
+    if args.save:
+        save(args.save)
+        print(f"saved {args.save}")
+    if args.plot:
+        plot(args.plot)
+        print(f"plot written to {args.plot}")
+    return 0
+
+
 def _cmd_simulate_cell(args):
     from myoforge.runtime import parse_protocol, simulate
 
@@ -103,18 +114,12 @@ def _cmd_simulate_cell(args):
                       atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True)
     a2 = next((n for n in kernel.state_names if n.endswith("/A_2")), None)
     print(result.summary(extra=a2))
-    if args.save:
-        if str(args.save).endswith(".csv"):
-            result.to_csv(args.save)
-        else:
-            result.to_npz(args.save)
-        print(f"saved {args.save}")
-    if args.plot:
+    def plot(path):
         from myoforge.runtime.plot import plot_cell
 
-        plot_cell(result, args.plot)
-        print(f"plot written to {args.plot}")
-    return 0
+        plot_cell(result, path)
+
+    return _write_outputs(args, result.to_csv if str(args.save).endswith(".csv") else result.to_npz, plot)
 
 
 def _cmd_simulate_fibre(args):
@@ -143,15 +148,12 @@ def _cmd_simulate_fibre(args):
         print(f"conduction velocity: {exc}")
     print(f"time: {st['wall_seconds']:.2f} s wall (reaction {st['reaction']:.2f} s, diffusion {st['diffusion']:.2f} s, "
           f"extracellular {st['extracellular']:.2f} s)")
-    if args.save:
-        result.save(args.save)
-        print(f"saved {args.save}")
-    if args.plot:
+    def plot(path):
         from myoforge.runtime.plot import plot_fibre
 
-        plot_fibre(result, args.plot)
-        print(f"plot written to {args.plot}")
-    return 0
+        plot_fibre(result, path)
+
+    return _write_outputs(args, result.save, plot)
 
 
 def _cmd_check(args):
