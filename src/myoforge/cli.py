@@ -7,6 +7,7 @@
     myoforge simulate-fibre --model shorten_fast --length 32 --dx 0.0625 --duration 30 [--stimulus end|centre]
                             [--firing-times T1,T2,...] [--split godunov|strang] [--save out.npz] [--plot out.png]
     myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
+    myoforge build-muscle CONFIG.toml --out DIR [--plot-units 1,5,10]
 
 Every command that reads a CellML file takes ``--strict`` (no lenient
 repairs) and ``--parameter-file values.toml`` (values for variables the model
@@ -156,6 +157,28 @@ def _cmd_simulate_fibre(args):
     return _write_outputs(args, result.save, plot)
 
 
+def _cmd_build_muscle(args):
+    from myoforge.runtime.muscle import build_muscle, write_outputs
+
+    s = build_muscle(args.config)
+    units = [int(v) for v in args.plot_units.split(",") if v.strip()] if args.plot_units else None
+    paths = write_outputs(s, args.out, plot_units=units)
+    fb, mu = s.fibres, s.units
+    print(f"{s.muscle.source}: {len(s.muscle.mesh.elements)} elements, "
+          + ", ".join(f"{c.name} {len(c.elements)}" for c in s.muscle.compartments))
+    print(f"{len(fb)} fibres (diameter {fb.diameter * 1000:g} um), {len(fb.x)} grid points "
+          f"(spacing {fb.gp_spacing:g} mm), fibre length {fb.length.mean():.1f} mm mean")
+    print(f"{len(mu)} motor units: sizes {' '.join(str(v) for v in mu.sizes)}; "
+          f"{int(mu.slow.sum())} slow ({100 * mu.sizes[mu.slow].sum() / mu.sizes.sum():.1f} % of fibres); "
+          f"last/first {mu.sizes[-1] / mu.sizes[0]:.3f}")
+    t = s.timings
+    print(f"time: {t['total']:.2f} s (mesh {t['mesh']:.2f}, fibres {t['fibres']:.2f}, motor units "
+          f"{t['motor_units']:.2f})")
+    for k, v in paths.items():
+        print(f"{k}: {v}")
+    return 0
+
+
 def _cmd_check(args):
     from myoforge.check import run_check, summary
 
@@ -226,6 +249,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", default=None, metavar="PNG")
     _source(s)
     s.set_defaults(func=_cmd_simulate_fibre)
+
+    s = sub.add_parser("build-muscle", help="mesh, mechanical fibres and motor units from a TOML configuration")
+    s.add_argument("config", metavar="CONFIG.toml")
+    s.add_argument("--out", required=True, metavar="DIR",
+                   help="writes mesh.vtu, fibres.vtu, motor_units.md, statistics.json (and motor_units.png)")
+    s.add_argument("--plot-units", default=None, metavar="1,5,10", help="motor units to draw (Fig. 4.12-like)")
+    s.set_defaults(func=_cmd_build_muscle)
 
     s = sub.add_parser("check", help="run the whole pipeline on every CellML file under the folders")
     s.add_argument("paths", nargs="+", metavar="DIR")

@@ -1,0 +1,426 @@
+"""Muscle structure (thesis 4.2-4.3): fibres on boxes and skewed blocks against their geometry,
+motor-unit sizes against brute force and closed forms, territories, configuration errors, outputs."""
+from __future__ import annotations
+
+import json
+import math
+
+import meshio
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from myoforge.cli import main as cli_main
+from myoforge.runtime.mechanics import Mechanics, MuscleMaterial, box_mesh
+from myoforge.runtime.muscle import (Compartment, ConfigError, FibreGrowthError, MuscleConfig, MuscleMesh, Weighting,
+                                     assign_motor_units, build_muscle, eq_4_11, exponential_sizes, geometric_mu1,
+                                     grow_fibres, motor_unit_sizes, slow_unit_count, statistics,
+                                     tibialis_anterior_mesh, write_outputs)
+from myoforge.runtime.muscle.geometry import face_local_nodes
+from myoforge.runtime.muscle.motor_units import _draw_weighted_centre
+from myoforge.runtime.muscle.report import _perpendicular_spacing
+
+from conftest import ROOT
+
+
+def _block(size, shape, mapping=None, fibre_xi=1, seed_face=0):
+    m = box_mesh(size, shape, mapping)
+    comp = Compartment("block", np.arange(len(m.elements)), np.zeros(0, dtype=np.int64), fibre_xi, seed_face)
+    mm = MuscleMesh(m, [comp])
+    from myoforge.runtime.muscle.geometry import boundary_seed_elements
+
+    comp.seed_elements = boundary_seed_elements(mm, comp)
+    return mm
+
+
+def _line_deviation(p):
+    """Largest distance of the points from the straight line through the first and last."""
+    d = (p[-1] - p[0]) / np.linalg.norm(p[-1] - p[0])
+    r = p - p[0]
+    return float(np.max(np.linalg.norm(r - np.outer(r @ d, d), axis=1)))
+
+
+# -- fibres --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("fibre_xi, seed_face", [(1, 0), (2, 1), (3, 0)])
+def test_box_fibres_straight_even_and_counted(fibre_xi, seed_face):
+    size, shape, D, gp = (12.0, 9.0, 6.0), (2, 2, 2), 1.5, 0.5
+    mm = _block(size, shape, fibre_xi=fibre_xi, seed_face=seed_face)
+    fb = grow_fibres(mm, D, gp)
+    ax = fibre_xi - 1
+    others = [d for d in range(3) if d != ax]
+    cross = size[others[0]] * size[others[1]]
+    assert len(fb) == round(cross / D ** 2)            # cross-section / D^2 (dimensions are multiples of D)
+    L = size[ax]
+    for f in range(len(fb)):
+        p = fb.points(f)
+        assert _line_deviation(np.vstack([p, fb.end[f]])) < 1e-9
+        # grown from the seed face to the far face, parallel to the axis
+        assert np.isclose(p[0, ax], 0.0 if seed_face == 0 else L)
+        assert np.isclose(fb.end[f, ax], L if seed_face == 0 else 0.0)
+        assert np.isclose(fb.length[f], L)
+        assert len(p) == math.floor(L / gp + 1e-9) + 1
+        assert np.isclose(fb.centre[f, ax], L / 2)
+    seg = fb.segment_lengths()
+    assert np.all(np.abs(seg - gp) <= 0.01 * gp)
+    # across: the seeds form a lattice of spacing D in both in-face directions
+    seeds = fb.x[fb.offsets[:-1]][:, others]
+    for d in (0, 1):
+        vals = np.unique(np.round(seeds[:, d], 9))
+        assert np.allclose(np.diff(vals), D)
+    sp = _perpendicular_spacing(fb, 0)
+    assert np.allclose(sp, D)
+
+
+def test_skewed_block_spacing_from_eq_4_4():
+    """Fibres along xi_3 of a block sheared by 30 degrees: seeds D / sin(60 deg) apart along x give
+    fibres D apart; the mean angle of eq. 4.5 is 60 degrees; grid points stay GP apart across the
+    three element boundaries."""
+    phi = math.radians(30.0)
+    D, gp = 1.0, 0.7
+    width = 10 * D / math.cos(phi)                     # ten fibres across x
+    mm = _block((width, 6.0, 9.0), (2, 2, 3), lambda X: X + np.outer(X[:, 2] * math.tan(phi), [1, 0, 0]),
+                fibre_xi=3)
+    fb = grow_fibres(mm, D, gp)
+    assert len(fb) == 10 * 6
+    for s, (na, nb, ta, tb, la, lb) in fb.seed_spacing.items():
+        assert math.isclose(math.degrees(ta), 60.0, abs_tol=1e-9)
+        assert math.isclose(math.degrees(tb), 90.0, abs_tol=1e-9)
+    sp = _perpendicular_spacing(fb, 0)
+    assert np.allclose(sp, D, rtol=1e-9)
+    seg = fb.segment_lengths()
+    assert np.all(np.abs(seg - gp) <= 0.01 * gp)
+    L = 9.0 / math.cos(phi)
+    assert np.allclose(fb.length, L)
+    assert all(len(fb.points(f)) == math.floor(L / gp) + 1 for f in range(len(fb)))
+    # the fibres pass through all three elements of their column
+    assert all(len(np.unique(fb.element[fb.offsets[f]:fb.offsets[f + 1]])) == 3 for f in range(len(fb)))
+
+
+def test_skewed_block_spacing_when_not_a_multiple():
+    """Seed counts are rounded, so the spacing is off by at most half a fibre over the face."""
+    phi = math.radians(20.0)
+    D = 1.0
+    mm = _block((7.3, 5.6, 8.0), (2, 1, 2), lambda X: X + np.outer(X[:, 2] * math.tan(phi), [1, 0, 0]), fibre_xi=3)
+    fb = grow_fibres(mm, D, 0.5)
+    n_x = round(7.3 / 2 * math.cos(phi) / D)           # per element
+    sp = _perpendicular_spacing(fb, 0)
+    assert np.all(np.abs(sp - D) <= D / (2 * n_x) + 1e-9)
+
+
+def test_curved_fibres_keep_grid_point_spacing():
+    """A bent block (the fibre coordinate follows an arc): Cartesian grid spacing within ErrTol and the
+    end point on the far face."""
+    R0 = 20.0
+
+    def bend(X):
+        r = R0 + X[:, 1]
+        a = X[:, 0] / R0
+        return np.stack([r * np.sin(a), r * np.cos(a) - R0, X[:, 2]], -1)
+
+    mm = _block((25.0, 4.0, 4.0), (3, 1, 1), bend)
+    fb = grow_fibres(mm, 1.0, 0.8, tolerance=0.01)
+    seg = fb.segment_lengths()
+    assert np.all(np.abs(seg - 0.8) <= 0.008)
+    # the end lies on the far face (angle 25/R0 from the start): in the plane through the axis
+    a_end = 25.0 / R0
+    n = np.array([math.cos(a_end), -math.sin(a_end), 0.0])
+    assert np.allclose((fb.end - [0.0, -R0, 0.0]) @ n, 0.0, atol=1e-9)
+    # and no grid spacing was skipped: the stub to the end face is shorter than one spacing
+    stub = np.linalg.norm(fb.end - fb.x[fb.offsets[1:] - 1], axis=1)
+    assert np.all(stub < 0.8 + 0.008)
+
+
+def test_seed_face_must_be_on_the_compartment_boundary():
+    mm = _block((3.0, 2.0, 2.0), (3, 1, 1))
+    mm.compartments[0].seed_elements = np.array([1])   # the middle element: its xi_1 = 0 face is inside
+    with pytest.raises(FibreGrowthError, match=r"seed element 1 .*not a face of the compartment's boundary"):
+        grow_fibres(mm, 0.5, 0.5)
+    mm.compartments[0].seed_elements = np.array([7])
+    with pytest.raises(FibreGrowthError, match="seed element 7 is not one of its elements"):
+        grow_fibres(mm, 0.5, 0.5)
+
+
+def test_neighbours_with_another_orientation_are_refused():
+    mm = _block((2.0, 1.0, 1.0), (2, 1, 1))
+    el = mm.mesh.elements
+    # turn the second element's xi_2 around (still right-handed if xi_3 turns too)
+    loc = np.array([[i, j, k] for k in range(3) for j in range(3) for i in range(3)])
+    perm = [i + 3 * (2 - j) + 9 * (2 - k) for i, j, k in loc]
+    el[1] = el[1][perm]
+    with pytest.raises(FibreGrowthError, match="share a face but not their xi orientation"):
+        grow_fibres(mm, 0.5, 0.5)
+
+
+# -- the generated muscle ------------------------------------------------------------------------
+
+def test_ta_mesh_structure():
+    mm = tibialis_anterior_mesh()
+    assert [c.name for c in mm.compartments] == ["superficial", "deep"]
+    assert [len(c.elements) for c in mm.compartments] == [4, 8]
+    assert mm.mesh.elements.shape == (12, 27)
+    el = mm.mesh.elements
+    # fused along the aponeurosis: the superficial xi_1 = 1 faces share their nodes with the deep ones
+    f1 = face_local_nodes(0, 1)
+    sup = set(el[mm.compartments[0].elements][:, f1].ravel())
+    deep_far = [e for e in mm.compartments[1].elements if e not in mm.compartments[1].seed_elements]
+    deep = set(el[deep_far][:, f1].ravel())
+    assert sup == deep
+    # every element right-handed with positive volume: the mechanics solver accepts the mesh
+    mech = Mechanics(mm.mesh, MuscleMaterial(c1=2.0, c2=3.0, A2_max=1.0), fibre=mm.fibre_directions())
+    assert mech.volume > 0
+    assert len(mm.proximal_nodes) and len(mm.distal_nodes)
+    assert np.all(mm.mesh.nodes[mm.distal_nodes, 2] < mm.mesh.nodes[mm.proximal_nodes, 2].min())
+
+
+def test_ta_fibres_follow_the_pennation_angles():
+    mm = tibialis_anterior_mesh(superficial_pennation=8.0, deep_pennation=14.0)
+    s = build_muscle(MuscleConfig.from_dict({"mesh": {"generator": "tibialis_anterior", "superficial_pennation": 8.0,
+                                                       "deep_pennation": 14.0},
+                                              "motor_units": {"count": 5}}))
+    st = statistics(s)
+    assert math.isclose(st["compartments"]["superficial"]["angle_to_line_of_action_deg"]["mean"], 8.0, abs_tol=1e-6)
+    assert math.isclose(st["compartments"]["deep"]["angle_to_line_of_action_deg"]["mean"], 14.0, abs_tol=1e-6)
+    assert len(mm.mesh.elements) == 12
+    fb = s.fibres
+    assert np.all(np.abs(fb.segment_lengths() - fb.gp_spacing) <= 0.01 * fb.gp_spacing)
+
+
+# -- motor-unit sizes ----------------------------------------------------------------------------
+
+def test_eq_4_11_is_the_continuum_form_and_4_10_sums_geometrically():
+    T, MU, R = 903, 10, 10.0
+    a = eq_4_11(T, MU, R)
+    integral, _ = quad(lambda i: a * math.exp(i * math.log(R) / MU), 1, MU)
+    assert math.isclose(integral, T, rel_tol=1e-10)
+    mu1 = geometric_mu1(T, MU, R)
+    sizes = exponential_sizes(mu1, R * mu1, MU)
+    assert math.isclose(sizes.sum(), T, rel_tol=1e-12)
+    assert math.isclose(sizes[-1] / sizes[0], R, rel_tol=1e-12)
+    assert abs(a - mu1) > 1.0                          # so 4.11 is not the exact rearrangement
+
+
+@pytest.mark.parametrize("total, units, ratio", [(903, 10, 10.0), (3565, 10, 10.0), (14577, 10, 10.0),
+                                                 (556, 10, 10.0), (903, 30, 10.0), (2000, 50, 20.0),
+                                                 (120, 4, 3.0), (10, 10, 10.0), (37, 3, 1.0), (50, 2, 4.0)])
+def test_sizes_sum_exactly_and_grow(total, units, ratio):
+    s = motor_unit_sizes(total, units, ratio)
+    assert len(s) == units and s.sum() == total and s.min() >= 1
+    assert np.all(np.diff(s) >= 0)
+    try:
+        t = motor_unit_sizes(total, units, ratio, "thesis")
+    except ValueError as exc:
+        assert "use method 'balanced'" in str(exc)
+    else:
+        assert t.sum() == total and t.min() >= 1 and np.all(np.diff(t) >= 0)
+
+
+THESIS_CASES = [(903, 10, 10.0), (3565, 10, 10.0), (14577, 10, 10.0), (556, 10, 10.0), (2196, 10, 10.0),
+                (8853, 10, 10.0), (903, 30, 10.0), (903, 50, 10.0)]
+
+
+@pytest.mark.parametrize("total, units, ratio", THESIS_CASES)
+def test_balanced_sizes_hold_the_ratio_and_the_exponential(total, units, ratio):
+    """Mu_n within half a fibre of R Mu_1 (the thesis' steps 1-6 do not manage that), Mu_1 within a
+    fibre of the real-valued solution of eq. 4.10 with the exact total (closed form), and the units
+    between them eq. 4.10 from Mu_1 to Mu_n times one factor c, to a fibre.  c departs from 1 by
+    about the rounding of Mu_1 relative to it (Mu_n is tied to R Mu_1), 0.5 / Mu_1."""
+    s = motor_unit_sizes(total, units, ratio)
+    assert abs(s[-1] - ratio * s[0]) <= 0.5
+    assert abs(s[0] - geometric_mu1(total, units, ratio)) <= 1.0
+    shape = exponential_sizes(s[0], s[-1], units)[1:-1]
+    c = s[1:-1].sum() / shape.sum()
+    assert abs(c - 1.0) <= 0.6 / s[0] + 0.01
+    assert np.all(np.abs(s[1:-1] - c * shape) <= 1.0)
+    try:
+        t = motor_unit_sizes(total, units, ratio, "thesis")
+    except ValueError:
+        return                                          # steps 1-6 find nothing here (903 fibres, 50 units)
+    assert abs(s[-1] - ratio * s[0]) <= abs(t[-1] - ratio * t[0])
+
+
+def test_too_few_fibres_for_the_ratio():
+    """10 fibres in 10 units cannot reach ratio 10: every unit gets one fibre (the largest ratio that fits)."""
+    assert motor_unit_sizes(10, 10, 10.0).tolist() == [1] * 10
+    s = motor_unit_sizes(25, 10, 10.0)
+    assert s.sum() == 25 and s[-1] / s[0] < 10
+
+
+def test_size_errors():
+    with pytest.raises(ValueError, match="at least 10 fibres"):
+        motor_unit_sizes(9, 10, 10.0)
+    with pytest.raises(ValueError, match="MU_ratio"):
+        motor_unit_sizes(100, 10, 0.5)
+
+
+@pytest.mark.parametrize("pct", [0.0, 10.0, 35.0, 70.0, 95.0, 100.0])
+def test_slow_units_closest_to_the_percentage(pct):
+    sizes = motor_unit_sizes(903, 10, 10.0)
+    k = slow_unit_count(sizes, pct)
+    cum = np.r_[0, np.cumsum(sizes)]
+    err = np.abs(cum - pct / 100 * sizes.sum())
+    assert err[k] == err.min()
+    # within one motor unit of the target: the error is at most half a neighbouring unit
+    neighbours = sizes[max(k - 1, 0):k + 1]
+    assert err[k] <= neighbours.max() / 2 + 1e-9
+
+
+# -- territories ---------------------------------------------------------------------------------
+
+def _box_fibres(n=(30, 30), seed=0):
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(np.arange(n[0]) * 2.0, np.arange(n[1]) * 2.0, indexing="ij"), -1).reshape(-1, 2)
+    z = rng.uniform(40, 60, len(g))
+    return np.column_stack([g, z])
+
+
+def test_every_fibre_in_exactly_one_unit_within_its_territory():
+    centres = _box_fibres()
+    sizes = motor_unit_sizes(len(centres), 20, 10.0)
+    mu = assign_motor_units(centres, sizes, slow_unit_count(sizes, 70), 0.05,
+                            Weighting(100, np.array([0.0, 0.0, 50.0]), 1.0), seed=3)
+    assert np.all(mu.fibre_unit >= 0)
+    assert np.array_equal(np.bincount(mu.fibre_unit, minlength=len(sizes)), sizes)
+    for u in range(len(mu)):
+        d = np.linalg.norm(centres[mu.fibres_of(u)] - mu.centre[u], axis=1)
+        assert np.all(d <= mu.radius[u] + 1e-9)
+    assert np.allclose(mu.radius_nominal, np.sqrt(sizes / (0.05 * np.pi)))
+    assert np.allclose(mu.radius, mu.radius_nominal * 1.05 ** mu.growth_steps)
+
+
+def test_same_seed_same_assignment():
+    centres = _box_fibres()
+    sizes = motor_unit_sizes(len(centres), 10, 10.0)
+    w = Weighting(50, np.array([0.0, 0.0, 50.0]), 1.0)
+    a = assign_motor_units(centres, sizes, 5, 0.05, w, w, seed=11)
+    b = assign_motor_units(centres, sizes, 5, 0.05, w, w, seed=11)
+    c = assign_motor_units(centres, sizes, 5, 0.05, w, w, seed=12)
+    assert np.array_equal(a.fibre_unit, b.fibre_unit) and np.array_equal(a.centre, b.centre)
+    assert not np.array_equal(a.fibre_unit, c.fibre_unit)
+
+
+def test_weighted_territories_lie_nearer_the_weighting_centre():
+    centres = _box_fibres((40, 40))
+    sizes = motor_unit_sizes(len(centres), 80, 10.0)
+    wc = np.array([0.0, 0.0, 50.0])
+    near, far = [], []
+    for seed in range(5):
+        w = assign_motor_units(centres, sizes, len(sizes), 0.05, Weighting(100, wc, 1.0), seed=seed)
+        u = assign_motor_units(centres, sizes, len(sizes), 0.05, Weighting(0, wc, 1.0), seed=seed)
+        assert w.weighted.all() and not u.weighted.any()
+        near.append(np.linalg.norm(w.centre - wc, axis=1).mean())
+        far.append(np.linalg.norm(u.centre - wc, axis=1).mean())
+    assert np.mean(near) < 0.75 * np.mean(far)
+
+
+def test_bin_draw_follows_eq_4_13():
+    """WTFN = 1: 68.27 % of the drawn bins lie in the nearest third; WTFN = 0.5: 95.45 %."""
+    dist = np.linspace(0.0, 100.0, 10001)                # a hundred fibre centres per bin
+    rng = np.random.default_rng(5)
+    for wtfn, expect in ((1.0, 0.6827), (0.5, 0.9545)):
+        w = Weighting(100, np.zeros(3), wtfn)
+        # bins beyond the last are redrawn, so the fraction is conditional on |d| < 100 bins
+        p_in = math.erf(100 / (100 / 3 * wtfn) / math.sqrt(2))
+        target = math.erf(1 / wtfn / math.sqrt(2)) / p_in
+        picks = np.array([_draw_weighted_centre(dist, w, rng) for _ in range(20000)])
+        frac = np.mean(dist[picks] < 100 / 3)
+        assert abs(frac - target) < 0.015, (wtfn, frac, target)
+        assert abs(target - expect) < 0.01
+
+
+# -- configuration, outputs, CLI -------------------------------------------------------------------
+
+def test_thesis_configuration_builds(tmp_path):
+    s = build_muscle(ROOT / "docs" / "muscle_ta.toml")
+    fb, mu = s.fibres, s.units
+    assert mu.sizes.sum() == len(fb) and len(mu) == 10
+    assert abs(mu.sizes[-1] - 10 * mu.sizes[0]) <= 0.5
+    assert mu.slow[:int(mu.slow.sum())].all()                # slow units are the smallest
+    paths = write_outputs(s, tmp_path, plot_units=[1, 5, 10])
+    lines = meshio.read(paths["fibres"])
+    assert lines.cells[0].type == "line" and len(lines.cells[0].data) == len(fb.x) - len(fb)
+    unit = lines.cell_data["motor_unit"][0]
+    assert set(np.unique(unit)) == set(range(1, 11))
+    st = json.loads((tmp_path / "statistics.json").read_text())
+    assert st["fibres"] == len(fb) and st["motor_units"]["sizes"] == mu.sizes.tolist()
+    assert (tmp_path / "motor_units.png").stat().st_size > 10000
+    assert "| 10 |" in (tmp_path / "motor_units.md").read_text()
+
+
+def test_user_mesh_round_trip(tmp_path):
+    """The generated muscle written to VTU and read back as a user's mesh (compartments from the cell
+    data) grows the same fibres."""
+    mm = tibialis_anterior_mesh()
+    mm.write_vtu(tmp_path / "ta.vtu")
+    (tmp_path / "user.toml").write_text('[mesh]\nfile = "ta.vtu"\nlabels = "compartment"\nproximal = "zmax"\n'
+                                        'distal = "zmin"\n[fibres]\ndiameter_um = 2000\n[motor_units]\ncount = 5\n')
+    s = build_muscle(tmp_path / "user.toml")
+    g = build_muscle(MuscleConfig.from_dict({"motor_units": {"count": 5}}))
+    assert len(s.fibres) == len(g.fibres)
+    assert np.allclose(np.sort(s.fibres.centre, axis=0), np.sort(g.fibres.centre, axis=0))
+    # explicit compartments with a seed face that is not on the compartment's boundary
+    (tmp_path / "bad.toml").write_text('[mesh]\nfile = "ta.vtu"\n[[compartments]]\nname = "deep"\n'
+                                       'elements = [4, 5, 6, 7, 8, 9, 10, 11]\nseed_elements = [5]\n')
+    with pytest.raises(ConfigError, match=r"bad.toml: fibres: compartment 'deep': the seed face .* seed element 5"):
+        build_muscle(tmp_path / "bad.toml")
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[fibres]\ndiameter_um = -5\n", r"\[fibres\] diameter_um: must be > 0"),
+    ("[fibres]\ngp_spacing_mm = 0\n", r"\[fibres\] gp_spacing_mm: must be > 0"),
+    ("[motor_units]\nslow_percent = 120\n", r"\[motor_units\] slow_percent: must lie in \[0, 100\]"),
+    ("[motor_units.slow_weighting]\npercent = -1\n", r"slow_weighting\] percent: must lie in \[0, 100\]"),
+    ("[motor_units.fast_weighting]\npercent = 50\n", r"fast_weighting\] centre: a weighting needs a centre"),
+    ("[motor_units]\ncount = 100000\n", r"\[motor_units\] count: 100000 motor units but only \d+ fibres"),
+    ("[motor_units]\nratio = 0.5\n", r"\[motor_units\] ratio: must be >= 1"),
+    ("[motor_units]\ncoutn = 3\n", r"\[motor_units\] coutn: unknown key"),
+    ("[mesh]\ngenerator = \"tibialis_anterior\"\nsuperficial_pennation = 95\n", r"\[mesh\]: TA mesh: superficial_pennation"),
+    ("[[compartments]]\nname = \"a\"\nelements = [0, 1]\nseed_face = 2\n", r"seed_face: must be 0 or 1"),
+    ("[[compartments]]\nname = \"a\"\nelements = [0, 99]\n", r"element 99 does not exist"),
+    ("[[compartments]]\nname = \"a\"\nelements = [0, 1]\nseed_elements = [3]\n", r"element 3 is not in compartment 'a'"),
+    ("[mesh]\nfile = \"nowhere.vtu\"\n", r"\[mesh\] file: .*nowhere.vtu does not exist"),
+    ("fibres = 3\n[fibres]\n", r"not valid TOML"),
+])
+def test_configuration_errors(tmp_path, text, message):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        build_muscle(p)
+
+
+def test_cli_build_muscle(tmp_path, capsys):
+    rc = cli_main(["build-muscle", str(ROOT / "docs" / "muscle_ta.toml"), "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "10 motor units" in out and (tmp_path / "fibres.vtu").exists()
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[fibres]\ndiameter_um = 0\n")
+    rc = cli_main(["build-muscle", str(bad), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "bad.toml: [fibres] diameter_um: must be > 0" in err and "Traceback" not in err
+
+
+def test_user_mesh_fibre_direction_from_cell_data(tmp_path):
+    """A box whose two halves are compartments with fibres along xi_3 (cell data fibre_xi = 3) from
+    xi_3 = 1 (seed_face = 1): fibres run down z, D apart; mixed fibre_xi in a compartment is refused."""
+    from myoforge.runtime.mechanics import VTK_HEX27
+
+    m = box_mesh((4.0, 2.0, 6.0), (2, 1, 2))
+    labels = np.array([0, 1, 0, 1])
+    path = tmp_path / "box.vtu"
+
+    def write(fxi):
+        meshio.Mesh(m.nodes, [("hexahedron27", m.elements[:, VTK_HEX27])],
+                    cell_data={"compartment": [labels], "fibre_xi": [np.asarray(fxi)],
+                               "seed_face": [np.ones(4, dtype=np.int64)]}).write(path)
+
+    write([3, 3, 3, 3])
+    s = build_muscle(MuscleConfig.from_dict({"mesh": {"file": str(path), "proximal": "zmax", "distal": "zmin"},
+                                             "fibres": {"diameter_um": 500.0, "gp_spacing_mm": 0.5},
+                                             "motor_units": {"count": 4}}))
+    fb = s.fibres
+    assert len(fb) == round(4.0 * 2.0 / 0.25) and len(s.muscle.compartments) == 2
+    assert np.allclose(fb.x[fb.offsets[:-1], 2], 6.0) and np.allclose(fb.end[:, 2], 0.0)
+    assert np.allclose(_perpendicular_spacing(fb, 0), 0.5)
+    write([3, 3, 1, 3])
+    with pytest.raises(ConfigError, match=r"cell data 'fibre_xi' must be .* compartment=0"):
+        build_muscle(MuscleConfig.from_dict({"mesh": {"file": str(path)}, "motor_units": {"count": 1}}))
