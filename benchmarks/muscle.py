@@ -30,22 +30,18 @@ DENSITY = {2000: 0.01, 1000: 0.04, 500: 0.16}
 
 
 def one_at_a_time(mm, diameter, gp):
-    """The baseline: every fibre grown by its own call (no vectorisation over fibres)."""
+    """The baseline: every fibre grown by its own call (no vectorisation over fibres), from the same
+    seeds (the default arc-length seeding, whose time is included on both sides)."""
     geo = F._Geometry(mm)
     t0 = time.perf_counter()
     n = 0
     for comp in mm.compartments:
         ax = comp.fibre_xi - 1
-        a, b = [d for d in range(3) if d != ax]
         for s, chain in F._columns(mm, comp).items():
-            k, _, _ = F._seed_layout(geo, comp, chain, diameter)
-            ua, ub = (np.arange(k[0]) + 0.5) / k[0], (np.arange(k[1]) + 0.5) / k[1]
-            for u in ua:
-                for v in ub:
-                    fixed = np.zeros((1, 3))
-                    fixed[0, a], fixed[0, b] = u, v
-                    F._grow_chain(geo, np.array(chain), fixed, ax, comp.seed_face, gp, 0.01 * gp, 60)
-                    n += 1
+            seeds, _ = F._arc_length_seeds(geo, comp, chain, diameter)
+            for p in seeds:
+                F._grow_chain(geo, np.array(chain), p[None], ax, comp.seed_face, gp, 0.01 * gp, 60)
+                n += 1
     return time.perf_counter() - t0, n
 
 

@@ -42,11 +42,12 @@ def _line_deviation(p):
 
 # -- fibres --------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("seeding", ["arc_length", "xi"])
 @pytest.mark.parametrize("fibre_xi, seed_face", [(1, 0), (2, 1), (3, 0)])
-def test_box_fibres_straight_even_and_counted(fibre_xi, seed_face):
+def test_box_fibres_straight_even_and_counted(fibre_xi, seed_face, seeding):
     size, shape, D, gp = (12.0, 9.0, 6.0), (2, 2, 2), 1.5, 0.5
     mm = _block(size, shape, fibre_xi=fibre_xi, seed_face=seed_face)
-    fb = grow_fibres(mm, D, gp)
+    fb = grow_fibres(mm, D, gp, seeding=seeding)
     ax = fibre_xi - 1
     others = [d for d in range(3) if d != ax]
     cross = size[others[0]] * size[others[1]]
@@ -72,7 +73,8 @@ def test_box_fibres_straight_even_and_counted(fibre_xi, seed_face):
     assert np.allclose(sp, D)
 
 
-def test_skewed_block_spacing_from_eq_4_4():
+@pytest.mark.parametrize("seeding", ["arc_length", "xi"])
+def test_skewed_block_spacing_from_eq_4_4(seeding):
     """Fibres along xi_3 of a block sheared by 30 degrees: seeds D / sin(60 deg) apart along x give
     fibres D apart; the mean angle of eq. 4.5 is 60 degrees; grid points stay GP apart across the
     three element boundaries."""
@@ -81,7 +83,7 @@ def test_skewed_block_spacing_from_eq_4_4():
     width = 10 * D / math.cos(phi)                     # ten fibres across x
     mm = _block((width, 6.0, 9.0), (2, 2, 3), lambda X: X + np.outer(X[:, 2] * math.tan(phi), [1, 0, 0]),
                 fibre_xi=3)
-    fb = grow_fibres(mm, D, gp)
+    fb = grow_fibres(mm, D, gp, seeding=seeding)
     assert len(fb) == 10 * 6
     for s, (na, nb, ta, tb, la, lb) in fb.seed_spacing.items():
         assert math.isclose(math.degrees(ta), 60.0, abs_tol=1e-9)
@@ -97,15 +99,38 @@ def test_skewed_block_spacing_from_eq_4_4():
     assert all(len(np.unique(fb.element[fb.offsets[f]:fb.offsets[f + 1]])) == 3 for f in range(len(fb)))
 
 
-def test_skewed_block_spacing_when_not_a_multiple():
+@pytest.mark.parametrize("seeding", ["arc_length", "xi"])
+def test_skewed_block_spacing_when_not_a_multiple(seeding):
     """Seed counts are rounded, so the spacing is off by at most half a fibre over the face."""
     phi = math.radians(20.0)
     D = 1.0
     mm = _block((7.3, 5.6, 8.0), (2, 1, 2), lambda X: X + np.outer(X[:, 2] * math.tan(phi), [1, 0, 0]), fibre_xi=3)
-    fb = grow_fibres(mm, D, 0.5)
+    fb = grow_fibres(mm, D, 0.5, seeding=seeding)
     n_x = round(7.3 / 2 * math.cos(phi) / D)           # per element
     sp = _perpendicular_spacing(fb, 0)
     assert np.all(np.abs(sp - D) <= D / (2 * n_x) + 1e-9)
+
+
+def test_tapered_block_arc_length_seeding_keeps_the_spacing():
+    """A block whose width in x doubles along z, fibres along y: evenly spaced xi seeds crowd on the
+    narrow side (the thesis' caveat); rows with their own counts stay D apart (to the rounding of a
+    row's count)."""
+    D = 1.0
+    mm = _block((8.0, 5.0, 12.0), (1, 1, 2), lambda X: X * np.c_[1 + X[:, 2] / 12.0, np.ones(len(X)), np.ones(len(X))],
+                fibre_xi=2)
+    arc = _perpendicular_spacing(grow_fibres(mm, D, 0.5), 0)
+    xi = _perpendicular_spacing(grow_fibres(mm, D, 0.5, seeding="xi"), 0)
+    assert np.all(np.abs(arc - D) <= 0.07 * D)           # 8-16 mm rows: half a fibre's rounding is <= 1/16
+    # what arc-length seeding corrects: the xi lattice comes down to 0.83 D here
+    assert xi.min() < 0.9 * D and np.abs(xi - D).max() > 2 * np.abs(arc - D).max()
+
+
+def test_ta_arc_length_spacing_is_the_diameter():
+    mm = tibialis_anterior_mesh()
+    fb = grow_fibres(mm, 1.0, 6.25)
+    for c in (0, 1):
+        sp = _perpendicular_spacing(fb, c)
+        assert abs(sp.mean() - 1.0) < 0.02 and sp.std() < 0.03 and sp.min() > 0.9
 
 
 def test_curved_fibres_keep_grid_point_spacing():
@@ -368,6 +393,7 @@ def test_user_mesh_round_trip(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ("[fibres]\ndiameter_um = -5\n", r"\[fibres\] diameter_um: must be > 0"),
     ("[fibres]\ngp_spacing_mm = 0\n", r"\[fibres\] gp_spacing_mm: must be > 0"),
+    ("[fibres]\nseeding = \"random\"\n", r"\[fibres\] seeding: must be 'arc_length' or 'xi'"),
     ("[motor_units]\nslow_percent = 120\n", r"\[motor_units\] slow_percent: must lie in \[0, 100\]"),
     ("[motor_units.slow_weighting]\npercent = -1\n", r"slow_weighting\] percent: must lie in \[0, 100\]"),
     ("[motor_units.fast_weighting]\npercent = 50\n", r"fast_weighting\] centre: a weighting needs a centre"),
@@ -424,3 +450,12 @@ def test_user_mesh_fibre_direction_from_cell_data(tmp_path):
     write([3, 3, 1, 3])
     with pytest.raises(ConfigError, match=r"cell data 'fibre_xi' must be .* compartment=0"):
         build_muscle(MuscleConfig.from_dict({"mesh": {"file": str(path)}, "motor_units": {"count": 1}}))
+
+
+def test_fibre_count_matches_the_volume_over_fibre_length():
+    """Evenly spaced fibres tile the muscle: count x D^2 (their cross-sections) equals the volume
+    (the mechanics' quadrature of the mesh) over the mean fibre length, to a few per cent."""
+    mm = tibialis_anterior_mesh()
+    fb = grow_fibres(mm, 1.0, 6.25)
+    volume = Mechanics(mm.mesh, MuscleMaterial(c1=2.0, c2=3.0, A2_max=1.0)).volume
+    assert abs(len(fb) * 1.0 ** 2 / (volume / fb.length.mean()) - 1.0) < 0.03

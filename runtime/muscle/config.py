@@ -17,6 +17,7 @@
     diameter_um = 2000.0                   # D_fibre
     gp_spacing_mm = 6.25                   # GP_spacing
     tolerance = 0.01                       # ErrTol / GP_spacing
+    seeding = "arc_length"                 # or "xi" (the thesis: evenly spaced in xi)
 
     [motor_units]
     count = 10
@@ -68,6 +69,7 @@ class MuscleConfig:
     diameter_um: float = 2000.0
     gp_spacing_mm: float = 6.25
     tolerance: float = 0.01
+    seeding: str = "arc_length"
     count: int = 10
     ratio: float = 10.0
     slow_percent: float = 70.0
@@ -136,8 +138,13 @@ class MuscleConfig:
         cfg.compartments = comps
         fib = data.get("fibres", {})
         for k, v in fib.items():
-            if k not in ("diameter_um", "gp_spacing_mm", "tolerance"):
-                raise err(f"[fibres] {k}", "unknown key; known: diameter_um, gp_spacing_mm, tolerance")
+            if k not in ("diameter_um", "gp_spacing_mm", "tolerance", "seeding"):
+                raise err(f"[fibres] {k}", "unknown key; known: diameter_um, gp_spacing_mm, tolerance, seeding")
+            if k == "seeding":
+                if v not in ("arc_length", "xi"):
+                    raise err("[fibres] seeding", f"must be 'arc_length' or 'xi', got {v!r}")
+                cfg.seeding = v
+                continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
                 raise err(f"[fibres] {k}", f"must be a number, got {v!r}")
         cfg.diameter_um = float(fib.get("diameter_um", cfg.diameter_um))
@@ -316,7 +323,7 @@ def build_muscle(config: MuscleConfig | str | Path) -> MuscleStructure:
     mm = cfg.build_mesh()
     t1 = time.perf_counter()
     try:
-        fibres = grow_fibres(mm, cfg.diameter_um / 1000.0, cfg.gp_spacing_mm, cfg.tolerance)
+        fibres = grow_fibres(mm, cfg.diameter_um / 1000.0, cfg.gp_spacing_mm, cfg.tolerance, seeding=cfg.seeding)
     except FibreGrowthError as exc:
         raise cfg._err("fibres", str(exc)) from None
     t2 = time.perf_counter()

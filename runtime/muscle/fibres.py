@@ -15,6 +15,15 @@ Two places where the extracted text cannot be taken literally:
 * the number of seed points along a face direction is ``round(l sin(theta) / D)`` (the averaged
   edge length divided by the spacing of eq. 4.4), at least one, placed at xi = (k + 1/2) / n.
 
+Seeds evenly spaced in xi (``seeding="xi"``, the thesis) crowd where an element's width varies
+along the face (the thesis warns of it: "equal xi spacing does not necessarily give ... equal
+spacing in Cartesian coordinates"); on the tapered TA-like mesh the fibres end up 0.86 D apart on
+average, down to 0.66 D.  The default ``seeding="arc_length"`` keeps eq. 4.4's rule but applies
+it per row: rows evenly spaced across the fibres (arc length times the sine of the local angle
+to the fibre direction, eq. 4.4 in integral form), each row with its own count from its own
+extent (averaged over the element column like eq. 4.5), its seeds evenly spaced the same way.
+On a parallelogram face this is the thesis' lattice.
+
 Positions are in mm; ``diameter`` and ``gp_spacing`` in mm too (the configuration file takes the
 thesis' micrometres for the diameter).
 """
@@ -169,10 +178,83 @@ def _seed_layout(geo: _Geometry, comp: Compartment, chain, diameter):
     return n, theta, ell
 
 
+def _line(geo, e, ax, fval, d, other, oval, m=33):
+    """Points (m, 3) of the element line xi_d in [0, 1] at xi_ax = fval, xi_other = oval, and its xi."""
+    xi = np.zeros((m, 3))
+    xi[:, ax], xi[:, d], xi[:, other] = fval, np.linspace(0.0, 1.0, m), oval
+    return geo.x(np.full(m, e), xi), xi
+
+
+def _perp_length(geo, chain, ax, d, other, ovals, m=33):
+    """For each xi_other in ``ovals``: the mean over the chain's xi_f faces of the length of the
+    line xi_d in [0, 1] times the sine of the fibre direction's angle to it (trapezoidal rule), i.e.
+    the line's extent across the fibres."""
+    ovals = np.atleast_1d(np.asarray(ovals, dtype=float))
+    k = len(ovals)
+    xi = np.zeros((k, m, 3))
+    xi[:, :, d] = np.linspace(0.0, 1.0, m)
+    xi[:, :, other] = ovals[:, None]
+    total = np.zeros(k)
+    for e in chain:
+        for fval in (0.0, 1.0):
+            xi[:, :, ax] = fval
+            flat = xi.reshape(-1, 3)
+            x = geo.x(np.full(len(flat), e), flat).reshape(k, m, 3)
+            J = geo.jac(np.full(len(flat), e), flat).reshape(k, m, 3, 3)
+            gf, gd = J[..., :, ax], J[..., :, d]
+            cos = np.sum(gf * gd, -1) / (np.linalg.norm(gf, axis=-1) * np.linalg.norm(gd, axis=-1))
+            sin = np.sqrt(np.clip(1.0 - cos ** 2, 0.0, 1.0))
+            seg = np.linalg.norm(np.diff(x, axis=1), axis=-1)
+            total += np.sum(seg * 0.5 * (sin[:, 1:] + sin[:, :-1]), axis=1)
+    return total / (2 * len(chain))
+
+
+def _even_in_arc(geo, e, ax, fval, d, other, oval, n):
+    """xi_d of n points at the centres of n equal pieces of the line on the seed face, measured
+    across the fibres (arc length times the sine of the local angle to the fibre direction)."""
+    x, xi = _line(geo, e, ax, fval, d, other, oval, m=129)
+    J = geo.jac(np.full(len(xi), e), xi).transpose(0, 2, 1)
+    gf = J[:, ax] / np.linalg.norm(J[:, ax], axis=1, keepdims=True)
+    gd = J[:, d] / np.linalg.norm(J[:, d], axis=1, keepdims=True)
+    sin = np.sqrt(np.clip(1.0 - np.sum(gf * gd, axis=1) ** 2, 0.0, 1.0))
+    seg = np.linalg.norm(np.diff(x, axis=0), axis=1) * 0.5 * (sin[1:] + sin[:-1])
+    cum = np.r_[0.0, np.cumsum(seg)]
+    return np.interp((np.arange(n) + 0.5) / n * cum[-1], cum, xi[:, d])
+
+
+def _arc_length_seeds(geo, comp, chain, diameter):
+    """Seeds in rows: rows evenly spaced in arc length across one in-face direction, each row with
+    its own count round(extent across the fibres / D) evenly spaced in arc length along it, so a
+    face whose width varies (a tapered element) keeps the spacing D.  Rows run along the direction
+    whose extent varies more over the face."""
+    ax = comp.fibre_xi - 1
+    a, b = [d for d in range(3) if d != ax]
+    fval = float(comp.seed_face)
+    e0 = chain[0]
+    ext = {d: _perp_length(geo, chain, ax, d, o, (0.0, 0.5, 1.0)) for d, o in ((a, b), (b, a))}
+    var = {d: np.ptp(ext[d]) / max(ext[d].mean(), 1e-300) for d in (a, b)}
+    along, across = (a, b) if var[a] >= var[b] else (b, a)       # rows run along `along`
+    n_rows = max(1, int(np.rint(ext[across][1] / diameter)))
+    rows = _even_in_arc(geo, e0, ax, fval, across, along, 0.5, n_rows)
+    counts = np.maximum(1, np.rint(_perp_length(geo, chain, ax, along, across, rows) / diameter)).astype(int)
+    pts = []
+    for r, n in zip(rows, counts):
+        for u in _even_in_arc(geo, e0, ax, fval, along, across, r, n):
+            p = np.zeros(3)
+            p[along], p[across] = u, r
+            pts.append(p)
+    return np.array(pts), (along, across, n_rows)
+
+
 def grow_fibres(mm: MuscleMesh, diameter: float, gp_spacing: float, tolerance: float = 0.01,
-                max_iterations: int = 60) -> Fibres:
+                max_iterations: int = 60, seeding: str = "arc_length") -> Fibres:
     """Seed and grow the fibres of every compartment.  ``diameter`` and ``gp_spacing`` in mm;
-    ``tolerance``: ErrTol as a fraction of GP_spacing (the thesis: 0.01)."""
+    ``tolerance``: ErrTol as a fraction of GP_spacing (the thesis: 0.01).  ``seeding``:
+    ``"arc_length"`` (default: rows with their own counts, evenly spaced across the fibres, so a
+    face whose width varies keeps the spacing D) or ``"xi"`` (the thesis: a lattice evenly spaced
+    in xi with the counts of eqs. 4.4-4.5).  On a parallelogram face both give the same seeds."""
+    if seeding not in ("xi", "arc_length"):
+        raise ValueError(f"seeding must be 'xi' or 'arc_length', got {seeding!r}")
     if not diameter > 0:
         raise ValueError(f"fibre diameter must be > 0, got {diameter!r}")
     if not gp_spacing > 0:
@@ -193,11 +275,14 @@ def grow_fibres(mm: MuscleMesh, diameter: float, gp_spacing: float, tolerance: f
         for s, chain in _columns(mm, comp).items():
             n, theta, ell = _seed_layout(geo, comp, chain, diameter)
             layout[s] = (int(n[0]), int(n[1]), float(theta[0]), float(theta[1]), float(ell[0]), float(ell[1]))
-            ua = (np.arange(n[0]) + 0.5) / n[0]
-            ub = (np.arange(n[1]) + 0.5) / n[1]
-            A, B = np.meshgrid(ua, ub, indexing="ij")
-            fixed = np.zeros((A.size, 3))
-            fixed[:, a], fixed[:, b] = A.ravel(), B.ravel()
+            if seeding == "xi":
+                ua = (np.arange(n[0]) + 0.5) / n[0]
+                ub = (np.arange(n[1]) + 0.5) / n[1]
+                A, B = np.meshgrid(ua, ub, indexing="ij")
+                fixed = np.zeros((A.size, 3))
+                fixed[:, a], fixed[:, b] = A.ravel(), B.ravel()
+            else:
+                fixed, _ = _arc_length_seeds(geo, comp, chain, diameter)
             res = _grow_chain(geo, np.array(chain), fixed, ax, comp.seed_face, gp_spacing, err_tol, max_iterations)
             iterations += res["iterations"]
             for f in range(len(fixed)):
@@ -216,7 +301,7 @@ def grow_fibres(mm: MuscleMesh, diameter: float, gp_spacing: float, tolerance: f
                   np.array(comp_of, dtype=np.int64), np.array(seed_of, dtype=np.int64),
                   np.array(lengths), np.array(centres).reshape(-1, 3), np.array(ends).reshape(-1, 3),
                   float(diameter), float(gp_spacing), float(tolerance), layout,
-                  {"iterations": iterations})
+                  {"iterations": iterations, "seeding": seeding})
 
 
 def _grow_chain(geo, chain, fixed, ax, seed_face, gp, err_tol, max_iterations):
