@@ -196,6 +196,10 @@ def test_ta_mesh_structure():
     assert mech.volume > 0
     assert len(mm.proximal_nodes) and len(mm.distal_nodes)
     assert np.all(mm.mesh.nodes[mm.distal_nodes, 2] < mm.mesh.nodes[mm.proximal_nodes, 2].min())
+    # refined: 5 x 7 x 11 and 7 x 7 x 11 node lattices sharing the 7 x 11 aponeurosis nodes
+    fine = tibialis_anterior_mesh(superficial_elements=(2, 3, 5), deep_elements=(3, 3, 5))
+    assert len(fine.mesh.nodes) == 5 * 7 * 11 + 7 * 7 * 11 - 7 * 11
+    assert [len(c.elements) for c in fine.compartments] == [30, 45]
 
 
 def test_ta_fibres_follow_the_pennation_angles():
@@ -241,7 +245,7 @@ def test_sizes_sum_exactly_and_grow(total, units, ratio):
 
 
 THESIS_CASES = [(903, 10, 10.0), (3565, 10, 10.0), (14577, 10, 10.0), (556, 10, 10.0), (2196, 10, 10.0),
-                (8853, 10, 10.0), (903, 30, 10.0), (903, 50, 10.0)]
+                (8853, 10, 10.0), (903, 30, 10.0), (903, 50, 10.0), (903, 10, 7.3), (2000, 12, 4.55)]
 
 
 @pytest.mark.parametrize("total, units, ratio", THESIS_CASES)
@@ -404,6 +408,7 @@ def test_user_mesh_round_trip(tmp_path):
     ("[[compartments]]\nname = \"a\"\nelements = [0, 1]\nseed_face = 2\n", r"seed_face: must be 0 or 1"),
     ("[[compartments]]\nname = \"a\"\nelements = [0, 99]\n", r"element 99 does not exist"),
     ("[[compartments]]\nname = \"a\"\nelements = [0, 1]\nseed_elements = [3]\n", r"element 3 is not in compartment 'a'"),
+    ("[[compartments]]\nname = \"a\"\nelements = [0, 1]\nseed_elements = [1.5]\n", r"seed_elements: must be a list of element indices"),
     ("[mesh]\nfile = \"nowhere.vtu\"\n", r"\[mesh\] file: .*nowhere.vtu does not exist"),
     ("fibres = 3\n[fibres]\n", r"not valid TOML"),
 ])

@@ -131,6 +131,11 @@ class MuscleConfig:
                     raise err(f"{where} {k}", "unknown key")
             if ("elements" in c) == ("label" in c):
                 raise err(where, "give exactly one of elements = [...] or label = value")
+            for key in ("elements", "seed_elements"):
+                v = c.get(key)
+                if v is not None and not (isinstance(v, list) and
+                                          all(isinstance(e, int) and not isinstance(e, bool) for e in v)):
+                    raise err(f"{where} {key}", f"must be a list of element indices (integers), got {v!r}")
             if c.get("fibre_xi", 1) not in (1, 2, 3):
                 raise err(f"{where} fibre_xi", f"must be 1, 2 or 3, got {c.get('fibre_xi')!r}")
             if c.get("seed_face", 0) not in (0, 1):

@@ -1,7 +1,8 @@
 """Mechanical fibres grown through a muscle mesh (thesis 4.2.2).
 
 Per compartment: seed points on the seed faces of the seed elements, spaced D_fibre / sin(theta)
-in both in-face directions (eqs. 4.4-4.5) and evenly in xi; from each seed a fibre grows along
+in both in-face directions (eqs. 4.4-4.5; evenly in xi as the thesis, or, by default, per row
+evenly across the fibres, see below); from each seed a fibre grows along
 the compartment's fibre xi direction with grid points GP_spacing apart in Cartesian distance
 (eqs. 4.6-4.9), crossing into the next element of the compartment with the other two xi kept,
 until the compartment's far face.

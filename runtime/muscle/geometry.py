@@ -181,19 +181,28 @@ def _structured(shape, mapping):
     return X, np.array(elems, dtype=np.int64)
 
 
-def _merge(blocks, tol=1e-9):
-    """Glue structured blocks by coincident nodes."""
+def _merge(blocks, tol=1e-7):
+    """Glue structured blocks by coincident nodes (within ``tol`` mm; a k-d tree, so no rounding
+    grid can split a pair that coincides)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
     nodes = np.concatenate([b[0] for b in blocks])
     offsets = np.cumsum([0] + [len(b[0]) for b in blocks])
     elems = [b[1] + o for b, o in zip(blocks, offsets)]
-    key = np.round(nodes / tol).astype(np.int64) if tol else nodes
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
-    order = np.argsort(first)            # keep the first occurrence's order
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
+    pairs = cKDTree(nodes).query_pairs(tol, output_type="ndarray")
+    n = len(nodes)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
+        coo_matrix((n, n))
+    _, label = connected_components(graph, directed=False)
+    # number the merged nodes in order of first appearance
+    _, first = np.unique(label, return_index=True)
+    order = np.argsort(first)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[order] = np.arange(len(first))
     new_nodes = nodes[first[order]]
-    return new_nodes, [rank[inverse[e]] for e in elems]
+    return new_nodes, [rank[label[e]] for e in elems]
 
 
 def tibialis_anterior_mesh(params: TAParameters | None = None, **overrides) -> MuscleMesh:

@@ -124,12 +124,16 @@ def _balanced(total, n_units, ratio):
         sizes = np.r_[mu1, _largest_remainder(exact * c, rest), mun]
         return (sizes, c) if np.all(np.diff(sizes) >= 0) else None
 
+    def ratio_error(mu1, mun):
+        err = abs(mun - ratio * mu1)
+        return 0.0 if err <= 0.5 else err                # within rounding, the shape decides
+
     best = None
     for mu1 in range(1, total // n_units + 1):
         mun = total - mu1 if n_units == 2 else max(mu1, int(round(ratio * mu1)))
         got = candidate(mu1, mun)
         if got is not None:
-            key = (abs(mun - ratio * mu1), abs(got[1] - 1.0), abs(mu1 - est))
+            key = (ratio_error(mu1, mun), abs(got[1] - 1.0), abs(mu1 - est))
             if best is None or key < best[0]:
                 best = (key, got[0])
     if best is None or best[0][0] > 0.5:
@@ -145,7 +149,7 @@ def _balanced(total, n_units, ratio):
                     if mu1 <= mun <= total:
                         got = candidate(mu1, mun)
                         if got is not None:
-                            key = (abs(mun - ratio * mu1), abs(got[1] - 1.0), abs(mu1 - est))
+                            key = (ratio_error(mu1, mun), abs(got[1] - 1.0), abs(mu1 - est))
                             if best is None or key < best[0]:
                                 best = (key, got[0])
                             hit = True
