@@ -202,6 +202,29 @@ def test_ta_mesh_structure():
     assert [len(c.elements) for c in fine.compartments] == [30, 45]
 
 
+def test_ta_compartment_faces_and_an_active_isometric_solve():
+    """The fibres of both compartments end on the same aponeurosis nodes; the activated muscle,
+    fixed at both ends, is in equilibrium (equal and opposite end reactions), mirror-symmetric
+    across x (no lateral force), and pulls its distal face proximally."""
+    mm = tibialis_anterior_mesh()
+    sup_end = mm.compartment_face_nodes("superficial", "end")
+    assert np.array_equal(sup_end, mm.compartment_face_nodes("deep", "end")) and len(sup_end) == 3 * 9
+    sup_seed = mm.compartment_face_nodes(0, "seed")
+    deep_seed = mm.compartment_face_nodes(1, "seed")
+    assert mm.mesh.nodes[sup_seed, 1].min() > mm.mesh.nodes[sup_end, 1].max()      # outer surfaces
+    assert mm.mesh.nodes[deep_seed, 1].max() < mm.mesh.nodes[sup_end, 1].min()
+    mat = MuscleMaterial(c1=0.02, c2=0.03, A2_max=1.0)
+    mech = Mechanics(mm.mesh, mat, fibre=mm.fibre_directions())
+    mech.set_activation(0.0, 1.0)
+    fixed = [(nodes, c, 0.0) for nodes in (mm.distal_nodes, mm.proximal_nodes) for c in range(3)]
+    sol = mech.solve(fixed, load_steps=2)
+    Fd = mech.reaction_force(sol.u, sol.p, mm.distal_nodes)
+    Fp = mech.reaction_force(sol.u, sol.p, mm.proximal_nodes)
+    assert np.allclose(Fd + Fp, 0.0, atol=1e-8 * np.abs(Fd).max())
+    assert abs(Fd[0]) < 1e-8 * abs(Fd[2])
+    assert Fd[2] < 0 < np.abs(sol.u).max()
+
+
 def test_ta_fibres_follow_the_pennation_angles():
     mm = tibialis_anterior_mesh(superficial_pennation=8.0, deep_pennation=14.0)
     s = build_muscle(MuscleConfig.from_dict({"mesh": {"generator": "tibialis_anterior", "superficial_pennation": 8.0,

@@ -84,6 +84,30 @@ class MuscleMesh:
         d[unset] = np.einsum("eaI,qa->eqI", Xe[unset], dN[:, :, 0])
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
+    def compartment_face_nodes(self, compartment, which: str = "seed") -> np.ndarray:
+        """Nodes of a compartment's fibre-origin surface (``"seed"``: the seed faces of its seed
+        elements) or of the faces its fibres end on (``"end"``: the far faces of the element
+        columns), e.g. to fix the deep compartment's origin on the tibia.  ``compartment``: index
+        or name."""
+        if isinstance(compartment, str):
+            names = [c.name for c in self.compartments]
+            if compartment not in names:
+                raise ValueError(f"no compartment {compartment!r}; the mesh has {names}")
+            compartment = names.index(compartment)
+        comp = self.compartments[compartment]
+        if which not in ("seed", "end"):
+            raise ValueError(f"which must be 'seed' or 'end', got {which!r}")
+        el = self.mesh.elements
+        ax = comp.fibre_xi - 1
+        if which == "seed":
+            faces = el[comp.seed_elements][:, face_local_nodes(ax, comp.seed_face)]
+        else:
+            starts = {frozenset(el[e, face_local_nodes(ax, comp.seed_face)].tolist()) for e in comp.elements}
+            far = face_local_nodes(ax, 1 - comp.seed_face)
+            ends = [e for e in comp.elements if frozenset(el[e, far].tolist()) not in starts]
+            faces = el[ends][:, far]
+        return np.unique(faces.ravel())
+
     def centroid(self, nodes) -> np.ndarray:
         return self.mesh.nodes[np.asarray(nodes)].mean(axis=0)
 
