@@ -17,7 +17,7 @@ from myoforge.runtime.muscle import (Compartment, ConfigError, FibreGrowthError,
                                      grow_fibres, motor_unit_sizes, slow_unit_count, statistics,
                                      tibialis_anterior_mesh, write_outputs)
 from myoforge.runtime.muscle.geometry import face_local_nodes
-from myoforge.runtime.muscle.motor_units import _draw_weighted_centre
+from myoforge.runtime.muscle.motor_units import _distance_bins, _draw_weighted_centre
 from myoforge.runtime.muscle.report import _perpendicular_spacing
 
 from conftest import ROOT
@@ -374,7 +374,8 @@ def test_bin_draw_follows_eq_4_13():
         # bins beyond the last are redrawn, so the fraction is conditional on |d| < 100 bins
         p_in = math.erf(100 / (100 / 3 * wtfn) / math.sqrt(2))
         target = math.erf(1 / wtfn / math.sqrt(2)) / p_in
-        picks = np.array([_draw_weighted_centre(dist, w, rng) for _ in range(20000)])
+        bins = _distance_bins(dist, w.bins)
+        picks = np.array([_draw_weighted_centre(bins, w, rng) for _ in range(20000)])
         frac = np.mean(dist[picks] < 100 / 3)
         assert abs(frac - target) < 0.015, (wtfn, frac, target)
         assert abs(target - expect) < 0.01

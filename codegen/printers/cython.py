@@ -210,8 +210,7 @@ def rhs_batch(double t, const double[:, ::1] y, const double[:, ::1] p, const do
     if out is None:
         out = _np.empty((N_STATES, n))
     cdef double[:, ::1] o = out
-    if o.shape[0] != N_STATES or o.shape[1] != n:
-        raise ValueError("out has the wrong shape")
+    _check_rows(o, N_STATES, n, "out")
     if n == 0:
         return out
     with nogil:
@@ -225,8 +224,7 @@ def jacobian_batch(double t, const double[:, ::1] y, const double[:, ::1] p, con
     if out is None:
         out = _np.empty((JAC_NNZ, n))
     cdef double[:, ::1] o = out
-    if o.shape[0] != JAC_NNZ or o.shape[1] != n:
-        raise ValueError("out has the wrong shape")
+    _check_rows(o, JAC_NNZ, n, "out")
     if n == 0 or JAC_NNZ == 0:
         return out
     with nogil:
@@ -237,13 +235,11 @@ def jacobian_batch(double t, const double[:, ::1] y, const double[:, ::1] p, con
 def lu_factor_batch(const double[::1] gamma, const double[:, ::1] jv, out=None):
     """LU factors of I - gamma[c]*J for n cells (``jv`` of shape (JAC_NNZ, n)); shape (LU_NNZ, n)."""
     cdef int n = gamma.shape[0]
-    if jv.shape[0] != JAC_NNZ or jv.shape[1] != n:
-        raise ValueError(f"jv must have shape ({{JAC_NNZ}}, {{n}}), got ({{jv.shape[0]}}, {{jv.shape[1]}})")
+    _check_rows(jv, JAC_NNZ, n, "jv")
     if out is None:
         out = _np.empty((LU_NNZ, n))
     cdef double[:, ::1] o = out
-    if o.shape[0] != LU_NNZ or o.shape[1] != n:
-        raise ValueError("out has the wrong shape")
+    _check_rows(o, LU_NNZ, n, "out")
     if n == 0 or LU_NNZ == 0:
         return out
     with nogil:
@@ -254,8 +250,8 @@ def lu_factor_batch(const double[::1] gamma, const double[:, ::1] jv, out=None):
 def lu_solve_batch(const double[:, ::1] lu, double[:, ::1] x):
     """Overwrite ``x`` (N_STATES, n) with the solution of (I - gamma*J) z = x, given ``lu_factor_batch``'s factors."""
     cdef int n = x.shape[1]
-    if x.shape[0] != N_STATES or lu.shape[0] != LU_NNZ or lu.shape[1] != n:
-        raise ValueError("lu must have shape (LU_NNZ, n) and x (N_STATES, n)")
+    _check_rows(x, N_STATES, n, "x")
+    _check_rows(lu, LU_NNZ, n, "lu")
     if n == 0 or LU_NNZ == 0:
         return
     with nogil:

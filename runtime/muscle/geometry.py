@@ -281,14 +281,14 @@ def tibialis_anterior_mesh(params: TAParameters | None = None, **overrides) -> M
     return MuscleMesh(mesh, comps, proximal, distal, "tibialis_anterior", dict(p.__dict__))
 
 
-def _cell_array(path, name):
-    """Per-element cell data ``name`` of the 27-node hexahedra in a mesh file, or None."""
+def _cell_arrays(path, names):
+    """Per-element cell data of the 27-node hexahedra in a mesh file, by name (None where absent);
+    one read of the file."""
     import meshio
 
     mm = meshio.read(path)
-    if name not in mm.cell_data:
-        return None
-    return np.concatenate([mm.cell_data[name][i] for i, c in enumerate(mm.cells) if c.type == "hexahedron27"])
+    return {name: (np.concatenate([mm.cell_data[name][i] for i, c in enumerate(mm.cells) if c.type == "hexahedron27"])
+                   if name in mm.cell_data else None) for name in names}
 
 
 def muscle_from_file(path, compartments: list[Compartment] | None = None, labels: str | None = "compartment",
@@ -303,7 +303,7 @@ def muscle_from_file(path, compartments: list[Compartment] | None = None, labels
     if compartments is None:
         if mesh.labels is None:
             raise ValueError(f"{path}: no compartments given and no {labels!r} cell data")
-        per_el = {k: _cell_array(path, k) for k in ("fibre_xi", "seed_face")}
+        per_el = _cell_arrays(path, ("fibre_xi", "seed_face"))
         compartments = []
         for value in np.unique(mesh.labels):
             els = np.nonzero(mesh.labels == value)[0]

@@ -271,20 +271,23 @@ def _weighted_units(sizes, members, percent, rng):
     return np.sort(order[:k])
 
 
-def _draw_weighted_centre(dist, w: Weighting, rng):
-    """Eqs. 4.12-4.14: bin the distances of all fibre centres into ``w.bins`` equal bins, draw a bin
-    index |N(0,1)| * bins/3 * WTFN, then a centre uniformly in that bin (redraw if past the last bin
-    or empty)."""
+def _distance_bins(dist, nb):
+    """Eq. 4.12's distances into ``nb`` equal bins between their minimum and maximum."""
     lo, hi = float(dist.min()), float(dist.max())
-    nb = int(w.bins)
     width = (hi - lo) / nb if hi > lo else 1.0
-    b = np.minimum(((dist - lo) / width).astype(np.int64), nb - 1)
+    return np.minimum(((dist - lo) / width).astype(np.int64), nb - 1)
+
+
+def _draw_weighted_centre(bins, w: Weighting, rng):
+    """Eqs. 4.13-4.14: draw a bin index |N(0,1)| * bins/3 * WTFN, then a fibre centre uniformly in
+    that bin (redraw if past the last bin or empty); ``bins`` from :func:`_distance_bins`."""
+    nb = int(w.bins)
     for _ in range(10000):
         d = abs(rng.standard_normal()) * nb / 3.0 * w.wtfn
         k = int(d)
         if k >= nb:
             continue
-        members = np.nonzero(b == k)[0]
+        members = np.nonzero(bins == k)[0]
         if len(members):
             return int(members[int(rng.random() * len(members)) % len(members)])
     raise RuntimeError("could not draw a weighted territory centre (no fibre centre in the drawn bins)")
@@ -316,8 +319,8 @@ def assign_motor_units(centres, sizes, n_slow: int, density: float, slow_weighti
         weighted[chosen] = True
         for u in chosen:
             which[int(u)] = w
-    dists = {id(w): np.linalg.norm(centres - np.asarray(w.centre, dtype=float), axis=1)   # eq. 4.12
-             for w in (slow_weighting, fast_weighting) if w.percent > 0}
+    bins = {id(w): _distance_bins(np.linalg.norm(centres - np.asarray(w.centre, dtype=float), axis=1), int(w.bins))
+            for w in (slow_weighting, fast_weighting) if w.percent > 0}               # eq. 4.12
     fibre_unit = -np.ones(nf, dtype=np.int64)
     free = np.ones(nf, dtype=bool)
     centre_fibre = np.zeros(nu, dtype=np.int64)
@@ -326,7 +329,7 @@ def assign_motor_units(centres, sizes, n_slow: int, density: float, slow_weighti
     steps = np.zeros(nu, dtype=np.int64)
     for u in range(nu):
         if weighted[u]:
-            c = _draw_weighted_centre(dists[id(which[u])], which[u], rng)
+            c = _draw_weighted_centre(bins[id(which[u])], which[u], rng)
         else:
             c = int(rng.integers(nf))
         centre_fibre[u] = c
