@@ -373,7 +373,17 @@ class Mechanics:
         self._slot = inv
         self._rows = (uniq // self.n).astype(np.int32)
         self._cols = (uniq % self.n).astype(np.int32)
+        # the keys are sorted, so (cols, indptr) is the CSR structure, fixed for every assembly
+        self._indptr = np.r_[0, np.cumsum(np.bincount(self._rows, minlength=self.n))].astype(np.int32)
         self._dofs = dofs
+
+    def _free_block(self, free):
+        """The CSC structure of K[free][:, free] and, per stored entry, its position in K.data: the
+        Newton iterations then fill it with one gather instead of slicing K twice."""
+        nnz = len(self._cols)
+        pos = sps.csr_matrix((np.arange(1, nnz + 1, dtype=float), self._cols, self._indptr), shape=(self.n, self.n))
+        block = pos[free][:, free].tocsc()
+        return block, block.data.astype(np.int64) - 1
 
     def _fields(self, u, p):
         m = self.mesh
@@ -480,7 +490,7 @@ class Mechanics:
             for elements, Kb in load_blocks:
                 np.add.at(Ke, (elements, slice(0, 81), slice(0, 81)), Kb)
         data = np.bincount(self._slot, weights=Ke.ravel(), minlength=len(self._rows))
-        K = sps.csr_matrix((data, (self._rows, self._cols)), shape=(self.n, self.n))
+        K = sps.csr_matrix((data, self._cols, self._indptr), shape=(self.n, self.n))
         return Ru, Rp, K
 
     # -- boundary conditions and Newton --------------------------------------------
@@ -510,6 +520,7 @@ class Mechanics:
         dof_fixed, first = np.unique(dof_fixed, return_index=True)
         target = target[first]
         free = np.setdiff1d(np.arange(self.n), dof_fixed)
+        block, take = self._free_block(free)
         start = u.ravel()[dof_fixed].copy()
         A1_full, A2_full = self.A1.copy(), self.A2.copy()
         history = []
@@ -539,7 +550,8 @@ class Mechanics:
                         raise IntegrationError(f"Newton did not converge in load step {step} "
                                                f"(|R| = {rn:.3e} after {it} iterations)")
                     t0 = _time.perf_counter()
-                    dx = splu(K[free][:, free].tocsc(), permc_spec="COLAMD", diag_pivot_thresh=0.1,
+                    Kff = sps.csc_matrix((K.data[take], block.indices, block.indptr), shape=block.shape)
+                    dx = splu(Kff, permc_spec="COLAMD", diag_pivot_thresh=0.1,
                               options={"SymmetricMode": True}).solve(-R)
                     stats["solve_seconds"] += _time.perf_counter() - t0
                     # backtracking: the first step length that reduces |R| (the residual and tangent there are
