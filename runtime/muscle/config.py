@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .fibres import FibreGrowthError, Fibres, grow_fibres
-from ..mechanics import read_mesh
+from ..fem import read_mesh
 from .geometry import (Compartment, MuscleMesh, TAParameters, boundary_seed_elements, muscle_from_file,
                        tibialis_anterior_mesh)
 from .motor_units import MotorUnits, Weighting, assign_motor_units, motor_unit_sizes, slow_unit_count

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..mechanics import VTK_HEX27, HexMesh, _with_corners, read_mesh, tensor_basis
+from ..fem import VTK_HEX27, HexMesh, read_mesh, tensor_basis, with_corners
 
 # local node index b = i + 3 j + 9 k of the 27-node element at xi = (i, j, k) / 2
 _LOCAL = np.array([[i, j, k] for k in range(3) for j in range(3) for i in range(3)])
@@ -70,7 +70,7 @@ class MuscleMesh:
     def fibre_directions(self) -> np.ndarray:
         """(ne, 27, 3) unit fibre directions at the mechanics' Gauss points (the compartment's xi
         direction), for ``Mechanics(mesh, material, fibre=...)``."""
-        from ..mechanics import gauss_points
+        from ..fem import gauss_points
 
         pts, _ = gauss_points()
         _, dN = tensor_basis(pts, 2)
@@ -260,7 +260,7 @@ def tibialis_anterior_mesh(params: TAParameters | None = None, **overrides) -> M
     elements = np.concatenate([e_sup, e_deep])
     ns, nd = len(e_sup), len(e_deep)
     labels = np.r_[np.zeros(ns, dtype=np.int64), np.ones(nd, dtype=np.int64)]
-    mesh = _with_corners(nodes, elements, labels)
+    mesh = with_corners(nodes, elements, labels)
 
     def seeds(first, shape):
         # elements of the first layer along xi_1 (local index e1 = 0)
