@@ -83,7 +83,11 @@ class ModelIR:
     input_defaults: tuple = ()  # per input: sympy expr in t/parameters (built-in stimulus) or None
     jacobian: Jacobian | None = None
     lu: object | None = None  # passes.sparse_lu.SparseLU: the plan of I - gamma*J's factorisation
-    breakpoints: tuple[float, ...] = ()
+    breakpoints: tuple = ()  # finite time breakpoints: sympy expressions in the parameters
+    periodic_breakpoints: tuple = ()  # (offset, period) expression pairs: offset + k*period for all k
+    breakpoint_owners: tuple = ()  # per finite breakpoint: -1 (the model's equations) or the input's index
+    periodic_owners: tuple = ()  # the same per periodic family
+    unrecognised_switches: tuple = ()  # messages: switches in time the integrators cannot cut at
     cse: tuple[tuple[sp.Symbol, sp.Expr], ...] | None = None  # joint CSE replacements, if run
     passes_run: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()  # repairs and libcellml warnings, as text

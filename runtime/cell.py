@@ -4,10 +4,12 @@ The backend is ODEPACK's LSODA (``scipy.integrate.odeint``), which switches
 automatically between non-stiff Adams and stiff BDF, as the thesis did
 (Sections 3.2.1 and 4.1.1), here with the generated analytic Jacobian.  The
 span is cut at every protocol edge and every time breakpoint of the model's
-own piecewise inputs, and LSODA is restarted on each segment, so no step
-straddles a stimulus edge.  Inside a segment, inputs are evaluated at times
-clipped strictly into the segment's interior, so the value on a segment is
-the value the protocol has there, whatever the integrator probes.
+own equations (finite ones, and periodic stimuli written with floor/rem: see
+``codegen/passes/breakpoints.py``), and the integrator (LSODA or CVODE) is
+restarted on each segment, so no step straddles a stimulus edge.  Inside a
+segment, the model and its inputs are evaluated at times clipped strictly
+into the segment's interior (by 1e-9 of its length), so the value on a
+segment is the value the switch has there, whatever the integrator probes.
 """
 from __future__ import annotations
 
@@ -39,6 +41,32 @@ def default_inputs(kernel: Kernel, parameters=None) -> dict:
     return out
 
 
+MAX_RESULT_BYTES = 4 * 2**30  # what one result may hold before we refuse to allocate it
+
+
+def _check_number(name, value, positive=False, nonnegative=False):
+    """A finite number (positive / non-negative where asked), else a ValueError naming ``name``."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and v <= 0:
+        raise ValueError(f"{name} must be positive, got {value!r}")
+    if nonnegative and v < 0:
+        raise ValueError(f"{name} must be zero or positive, got {value!r}")
+    return v
+
+
+def _check_size(nbytes, what, option, limit=None):
+    """Refuse, before allocating, a result larger than ``limit`` bytes, naming the option that sets its size."""
+    limit = MAX_RESULT_BYTES if limit is None else limit
+    if nbytes > limit:
+        raise ValueError(f"{what} would need {nbytes / 2**30:.3g} GiB (limit {limit / 2**30:.3g} GiB); "
+                         f"increase {option}")
+
+
 def _tolerances(kernel, rtol, atol, error_control):
     if error_control not in ERROR_CONTROLS:
         raise ValueError(f"error_control must be one of {ERROR_CONTROLS}, got {error_control!r}")
@@ -53,16 +81,40 @@ def _tolerances(kernel, rtol, atol, error_control):
         rtol[:] = 0.0
     elif error_control == "relative":
         atol[:] = 1e-20  # LSODA needs a positive weight (states can be 0); relative control otherwise
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if not np.all(np.isfinite(tol)):
+            raise ValueError(f"{name} must be finite, got {tol[~np.isfinite(tol)][0]!r}")
     if np.any(rtol < 0) or np.any(atol < 0):
         raise ValueError("tolerances must be non-negative")
     return rtol, atol
 
 
-def _segments(t0, t1, protocols):
+def _segments(kernel, p, t0, t1, protocols, t_eval):
+    """Protocol edges and the model's own time breakpoints in [t0, t1], sorted.
+
+    Edges closer than round-off (1e-12 of the span's scale) are merged, and an
+    edge that close to an output time is moved onto it: otherwise a segment
+    would start a few ulps before its first output time, which CVODE refuses
+    (CV_TOO_CLOSE) and which records nothing useful."""
     edges = {t0, t1}
-    for p in protocols:
-        edges.update(p.edges(t0, t1))
-    return np.array(sorted(edges))
+    for pr in protocols:
+        edges.update(pr.edges(t0, t1))
+    edges.update(kernel.breakpoints(t0, t1, p))
+    e = np.array(sorted(edges))
+    tol = 1e-12 * max(abs(t0), abs(t1), 1.0)
+    keep = np.concatenate([[True], np.diff(e) > tol])
+    keep[-1] = True
+    e = e[keep]
+    if len(e) > 2 and e[-1] - e[-2] <= tol:
+        e = np.delete(e, -2)
+    if len(e) > 2 and len(t_eval):
+        inner = e[1:-1]
+        k = np.clip(np.searchsorted(t_eval, inner), 1, len(t_eval) - 1)
+        nearest = np.where(np.abs(t_eval[k - 1] - inner) <= np.abs(t_eval[k] - inner), t_eval[k - 1], t_eval[k])
+        close = np.abs(nearest - inner) <= tol
+        inner[close] = nearest[close]
+        e = np.unique(np.concatenate([[t0], inner, [t1]]))
+    return e
 
 
 def simulate(
@@ -125,16 +177,23 @@ def simulate(
     if not isinstance(kernel, Kernel):
         kernel = Kernel(kernel)
     mod = kernel.module
+    _check_number("t0", t0)
     if t_end is None:
         if duration is None:
             raise ValueError("give duration or t_end")
+        _check_number("duration", duration, positive=True)
         t_end = t0 + duration
+    _check_number("t_end", t_end)
     if not t_end > t0:
         raise ValueError(f"the end time {t_end} must be after the start time {t0}")
+    _check_number("max_step", max_step, nonnegative=True)
     if t_eval is None:
         if dt_out is None:
             dt_out = (t_end - t0) / 1000.0
+        _check_number("dt_out", dt_out, positive=True)
         n_out = int(np.floor((t_end - t0) / dt_out + 1e-9)) + 1
+        _check_size(n_out * (kernel.n_states + len(kernel.output_names) + len(kernel.input_names) + 1) * 8,
+                    f"{n_out} output times (duration / dt_out)", "dt_out (--dt-out)")
         t_eval = t0 + dt_out * np.arange(n_out)
         if t_eval[-1] < t_end - 1e-12 * abs(t_end):
             t_eval = np.append(t_eval, t_end)
@@ -153,7 +212,7 @@ def simulate(
     proto_list = [protos[n] for n in kernel.input_names]
     rtol_v, atol_v = _tolerances(kernel, rtol, atol, error_control)
 
-    edges = _segments(t0, t_end, proto_list)
+    edges = _segments(kernel, p, t0, t_end, proto_list, t_eval)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if kernel.n_states == 0:
@@ -221,24 +280,23 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
 
             def f(t, yy):
                 last_seen[0], last_seen[1] = t, yy
-                return rhs_k(t, yy, p, u, dydt)
+                return rhs_k(min(max(t, lo), hi), yy, p, u, dydt)
 
             def jf(t, yy):
-                return jac_k(t, yy, p, u, jac)
+                return jac_k(min(max(t, lo), hi), yy, p, u, jac)
         else:
             def set_inputs(t):
                 tc = min(max(t, lo), hi)
                 for k, pr in enumerate(proto_list):
                     u[k] = pr.value(tc)
+                return tc
 
             def f(t, yy):
                 last_seen[0], last_seen[1] = t, yy
-                set_inputs(t)
-                return rhs_k(t, yy, p, u, dydt)
+                return rhs_k(set_inputs(t), yy, p, u, dydt)
 
             def jf(t, yy):
-                set_inputs(t)
-                return jac_k(t, yy, p, u, jac)
+                return jac_k(set_inputs(t), yy, p, u, jac)
 
         k_end = out_k
         while k_end < len(t_eval) and t_eval[k_end] <= b:

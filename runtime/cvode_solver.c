@@ -35,20 +35,22 @@ static void err_handler(int error_code, const char *module, const char *function
     snprintf((char *)eh_data, 256, "%s", msg);
 }
 
-static void set_inputs(mf_data *d, double t)
+/* The time at which the model is evaluated: t clipped strictly inside the
+   segment, so a switch of the model's own at a segment's edge (a stimulus
+   written into its equations) has the value it has inside the segment. */
+static double set_inputs(mf_data *d, double t)
 {
-    if (d->inputs) {
-        double tc = t < d->lo ? d->lo : (t > d->hi ? d->hi : t);
-        d->inputs(tc, d->p, d->u);
-    }
+    double tc = t < d->lo ? d->lo : (t > d->hi ? d->hi : t);
+    if (d->inputs) d->inputs(tc, d->p, d->u);
+    return tc;
 }
 
 static int f_cb(sunrealtype t, N_Vector y, N_Vector ydot, void *user)
 {
     mf_data *d = (mf_data *)user;
-    set_inputs(d, t);
+    double tc = set_inputs(d, t);
     double *out = N_VGetArrayPointer(ydot);
-    d->rhs(t, N_VGetArrayPointer(y), d->p, d->u, out);
+    d->rhs(tc, N_VGetArrayPointer(y), d->p, d->u, out);
     for (int i = 0; i < d->n; ++i)
         if (!isfinite(out[i])) return 1; /* recoverable: CVODE cuts the step */
     return 0;
@@ -62,8 +64,8 @@ static int jac_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J, void *use
     sunindextype *ptr = SM_INDEXPTRS_S(J), *idx = SM_INDEXVALS_S(J);
     for (int i = 0; i <= d->n; ++i) ptr[i] = d->indptr[i];
     for (int k = 0; k < d->nnz; ++k) idx[k] = d->indices[k];
-    set_inputs(d, t);
-    d->jac(t, N_VGetArrayPointer(y), d->p, d->u, SM_DATA_S(J));
+    double tc = set_inputs(d, t);
+    d->jac(tc, N_VGetArrayPointer(y), d->p, d->u, SM_DATA_S(J));
     return 0;
 }
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+import warnings
 
 import numpy as np
 
@@ -48,6 +49,8 @@ class Kernel:
         self.units[module.VOI_NAME] = module.VOI_UNITS
         self.voi_name = module.VOI_NAME
         self.time_breakpoints = tuple(module.TIME_BREAKPOINTS)
+        for message in getattr(module, "UNRECOGNISED_TIME_SWITCHES", ()):
+            warnings.warn(f"{module.MODEL_NAME}: {message}", stacklevel=2)
         self.input_has_default = tuple(module.INPUT_HAS_DEFAULT)
         self.jac_indptr = np.asarray(module.JAC_INDPTR)
         self.jac_indices = np.asarray(module.JAC_INDICES)
@@ -84,6 +87,34 @@ class Kernel:
         for k, v in (overrides or {}).items():
             p[self.parameter_index(k)] = v
         return p
+
+    def breakpoints(self, t0: float, t1: float, parameters=None, owner: int = -1, limit: int = 1_000_000) -> list[float]:
+        """The model's own switch times in ``(t0, t1)`` at ``parameters`` (default: the defaults).
+
+        ``owner`` -1: the switches of the model's own equations (always in
+        force); ``k``: those of input k's built-in equation (in force while
+        the input follows it).  Finite breakpoints and every member of each
+        periodic family (a stimulus written with ``floor``/``rem``).  More
+        than ``limit`` of them is refused with the family named: it would cut
+        the span into more segments than can be integrated."""
+        p = self.module.default_parameters() if parameters is None else np.ascontiguousarray(parameters, float)
+        finite, periodic = self.module.time_breakpoints(p)
+        mine = np.asarray(self.module.TIME_BREAKPOINT_OWNERS, dtype=int) == owner
+        out = [float(b) for b in finite[mine] if t0 < b < t1]
+        mine = np.asarray(self.module.PERIODIC_BREAKPOINT_OWNERS, dtype=int) == owner
+        for offset, period in periodic[mine]:
+            if not (np.isfinite(offset) and np.isfinite(period)) or period <= 0:
+                raise ValueError(f"{self.name}: a periodic switch in time has offset {offset:g} and period "
+                                 f"{period:g}; the period must be positive and finite (check the parameters)")
+            k0 = int(np.floor((t0 - offset) / period))
+            k1 = int(np.ceil((t1 - offset) / period))
+            if k1 - k0 > limit:
+                raise ValueError(f"{self.name}: the model switches every {period:g} {self.units.get(self.voi_name, '')}"
+                                 f", {k1 - k0} times in [{t0:g}, {t1:g}] (more than {limit}): shorten the span "
+                                 "or change the period")
+            ts = offset + period * np.arange(k0, k1 + 1)
+            out.extend(float(x) for x in ts if t0 < x < t1)
+        return sorted(set(out))
 
     def jacobian_sparse(self, values):
         """A scipy CSR matrix from Jacobian values."""

@@ -14,6 +14,15 @@ from typing import Callable, Sequence
 import numpy as np
 
 
+MAX_EDGES = 1_000_000  # integrator restarts one protocol may ask for
+
+
+def _finite(**values):
+    for name, v in values.items():
+        if not np.isfinite(float(v)):
+            raise ValueError(f"the protocol's {name} must be finite, got {v!r}")
+
+
 class Protocol:
     """Base class.  ``piecewise_constant`` protocols are constant between edges."""
 
@@ -54,6 +63,13 @@ class PulseTimes(Protocol):
 
     def __post_init__(self):
         self.times = np.sort(np.asarray(self.times, dtype=float))
+        _finite(amplitude=self.amplitude, width=self.width, baseline=self.baseline)
+        if len(self.times) == 0:
+            raise ValueError("give at least one pulse time")
+        if not np.all(np.isfinite(self.times)):
+            raise ValueError(f"pulse times must be finite, got {self.times[~np.isfinite(self.times)][0]!r}")
+        if len(self.times) > MAX_EDGES // 2:
+            raise ValueError(f"{len(self.times)} pulses: more than {MAX_EDGES // 2}, each an integrator restart")
         if self.width <= 0:
             raise ValueError(f"pulse width must be positive, got {self.width}")
         if len(self.times) > 1 and np.min(np.diff(self.times)) < self.width:
@@ -79,12 +95,14 @@ class PulseTimes(Protocol):
 def PulseTrain(amplitude: float, width: float, period: float, start: float = 0.0,
                count: int | None = None, stop: float | None = None, baseline: float = 0.0) -> PulseTimes:
     """``count`` pulses (or until ``stop``) every ``period`` from ``start``."""
-    if period <= 0:
+    if not period > 0:
         raise ValueError(f"period must be positive, got {period}")
     if count is None:
         if stop is None:
             raise ValueError("give count or stop")
         count = int(np.floor((stop - start) / period + 1e-9)) + 1
+    if count > MAX_EDGES // 2:
+        raise ValueError(f"{count} pulses: more than {MAX_EDGES // 2}, each an integrator restart")
     times = start + period * np.arange(count)
     return PulseTimes(times, amplitude, width, baseline)
 
@@ -131,7 +149,7 @@ class Builtin(Protocol):
         return self.kernel.module.inputs_default_trajectory(t, self.parameters)[:, self.index].copy()
 
     def edges(self, t0, t1):
-        return [b for b in self.kernel.time_breakpoints if t0 < b < t1]
+        return self.kernel.breakpoints(t0, t1, self.parameters, owner=self.index)
 
 
 def parse_protocol(text: str) -> Protocol:
@@ -164,8 +182,9 @@ class OpenPulseTrain(Protocol):
     """A pulse train without end (pulses every period from start)."""
 
     def __init__(self, amplitude, width, period, start):
+        _finite(amplitude=amplitude, width=width, period=period, start=start)
         if period <= 0 or width <= 0 or width > period:
-            raise ValueError("need 0 < width <= period")
+            raise ValueError(f"need 0 < width <= period, got width {width:g} and period {period:g}")
         self.amplitude, self.width, self.period, self.start = amplitude, width, period, start
 
     def value(self, t):
@@ -180,6 +199,11 @@ class OpenPulseTrain(Protocol):
         return np.where((t >= self.start) & (phase < self.width), float(self.amplitude), 0.0)
 
     def edges(self, t0, t1):
+        count = 2 * (t1 - max(t0, self.start)) / self.period
+        if count > MAX_EDGES:
+            raise ValueError(f"the pulse train (period {self.period:g}, width {self.width:g}) has {count:.3g} edges in "
+                             f"[{t0:g}, {t1:g}], more than {MAX_EDGES}: each is an integrator restart; use a longer "
+                             "period or a shorter span")
         k0 = max(0, int(np.floor((t0 - self.start) / self.period)))
         out = []
         k = k0

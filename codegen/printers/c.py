@@ -216,6 +216,7 @@ class KernelSource:
             f"void {p}_jac_batch({b}, double *restrict jv)",
             f"void {p}_lu_factor_batch(int n, const double *restrict gamma, const double *restrict jv, double *restrict lu)",
             f"void {p}_lu_solve_batch(int n, const double *restrict lu, double *restrict x)",
+            f"void {p}_time_breakpoints(const double *p, double *out)",
         ]
 
     def header(self, banner: str) -> str:
@@ -230,6 +231,8 @@ class KernelSource:
             f"#define {self.prefix.upper()}_N_OUTPUTS {len(ir.outputs)}",
             f"#define {self.prefix.upper()}_JAC_NNZ {nnz}",
             f"#define {self.prefix.upper()}_LU_NNZ {ir.lu.nnz if ir.lu is not None else 0}",
+            f"#define {self.prefix.upper()}_N_TIME_BREAKPOINTS {len(ir.breakpoints)}",
+            f"#define {self.prefix.upper()}_N_PERIODIC_BREAKPOINTS {len(ir.periodic_breakpoints)}",
             "",
         ]
         lines += [sig + ";" for sig in self.signatures()]
@@ -262,6 +265,7 @@ class KernelSource:
         out += self._emit(sig[4], rhs_b, True)
         out += self._emit(sig[5], jv_b, True)
         out += self._emit_lu(sig[6], sig[7])
+        out += self._emit_breakpoints(sig[8])
         return "\n".join(out) + "\n"
 
     def _emit_lu(self, factor_sig, solve_sig):
@@ -386,6 +390,17 @@ class KernelSource:
                 "}",
                 "",
             ]
+        return lines
+
+    def _emit_breakpoints(self, signature):
+        """The finite breakpoints, then (offset, period) per periodic family, from the parameters."""
+        ir = self.ir
+        printer = CKernelPrinter(self._map(False), nla_prefix=self.prefix)
+        values = list(ir.breakpoints) + [e for pair in ir.periodic_breakpoints for e in pair]
+        lines = [signature, "{", "    (void)p; (void)out;"]
+        for k, e in enumerate(values):
+            lines.append(f"    out[{k}] = {printer.doprint(sp.sympify(e))};")
+        lines += ["}", ""]
         return lines
 
     def _emit_defaults(self, signature):

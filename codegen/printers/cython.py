@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..passes.breakpoints import evaluate_breakpoints
 from .c import comment_safe
 
 TEMPLATE = r'''# {banner}
@@ -31,6 +32,7 @@ cdef extern from "{header}" nogil:
     void {p}_jac_batch(int n, double t, const double *y, const double *p, const double *u, double *jv)
     void {p}_lu_factor_batch(int n, const double *gamma, const double *jv, double *lu)
     void {p}_lu_solve_batch(int n, const double *lu, double *x)
+    void {p}_time_breakpoints(const double *p, double *out)
     const int {p}_jac_indptr[]
     const int {p}_jac_indices[]
 
@@ -50,6 +52,13 @@ INPUT_HAS_DEFAULT = tuple(v["builtin"] for v in METADATA["inputs"])
 OUTPUT_NAMES = tuple(v["name"] for v in METADATA["outputs"])
 OUTPUT_UNITS = tuple(v["units"] for v in METADATA["outputs"])
 TIME_BREAKPOINTS = tuple(METADATA["time_breakpoints"])
+PERIODIC_TIME_BREAKPOINTS = tuple(tuple(x) for x in METADATA["periodic_time_breakpoints"])
+N_TIME_BREAKPOINTS = len(TIME_BREAKPOINTS)
+N_PERIODIC_BREAKPOINTS = len(PERIODIC_TIME_BREAKPOINTS)
+# who owns each breakpoint: -1 the model's own equations, k the built-in equation of input k
+TIME_BREAKPOINT_OWNERS = tuple(METADATA["time_breakpoint_owners"])
+PERIODIC_BREAKPOINT_OWNERS = tuple(METADATA["periodic_breakpoint_owners"])
+UNRECOGNISED_TIME_SWITCHES = tuple(METADATA["unrecognised_time_switches"])
 N_STATES = {n_states}
 N_PARAMETERS = {n_params}
 N_INPUTS = {n_inputs}
@@ -258,6 +267,20 @@ def lu_solve_batch(const double[:, ::1] lu, double[:, ::1] x):
         {p}_lu_solve_batch(n, &lu[0, 0], &x[0, 0])
 
 
+def time_breakpoints(const double[::1] p):
+    """The model's own switch times at parameters ``p``: (finite times, (offset, period) rows).
+
+    A periodic row stands for every ``offset + k*period``, ``k`` an integer."""
+    _check(p, N_PARAMETERS, "p")
+    out = _np.zeros(N_TIME_BREAKPOINTS + 2 * N_PERIODIC_BREAKPOINTS + 1)
+    cdef double[::1] o = out
+    with nogil:
+        {p}_time_breakpoints(&p[0] if {n_params} else NULL, &o[0])
+    finite = out[:N_TIME_BREAKPOINTS].copy()
+    periodic = out[N_TIME_BREAKPOINTS:N_TIME_BREAKPOINTS + 2 * N_PERIODIC_BREAKPOINTS].reshape(-1, 2).copy()
+    return finite, periodic
+
+
 def c_functions():
     """The raw C kernels as PyCapsules named ``myoforge.<kernel>``, for C-level integrators."""
     return {{
@@ -276,6 +299,7 @@ def c_functions():
 def metadata(ir, generator: str) -> dict:
     jac = ir.jacobian
     indptr = jac.indptr(ir.n_states) if jac is not None else [0] * (ir.n_states + 1)
+    finite, periodic = evaluate_breakpoints(ir)
     return {
         "model": ir.name,
         "source": Path(ir.source).name,
@@ -288,7 +312,11 @@ def metadata(ir, generator: str) -> dict:
         "outputs": [{"name": v.qname, "units": v.units} for v in ir.outputs],
         "jac_indptr": indptr,
         "jac_indices": list(jac.cols) if jac is not None else [],
-        "time_breakpoints": list(ir.breakpoints),
+        "time_breakpoints": finite,
+        "periodic_time_breakpoints": [list(x) for x in periodic],
+        "time_breakpoint_owners": list(ir.breakpoint_owners),
+        "periodic_breakpoint_owners": list(ir.periodic_owners),
+        "unrecognised_time_switches": list(ir.unrecognised_switches),
         "lu_order": list(ir.lu.order) if ir.lu is not None else [],
         "passes": list(ir.passes_run),
     }
