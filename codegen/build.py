@@ -5,10 +5,23 @@ bytes, the options (inputs, parameters, outputs, passes), the generator's own
 source, the compiler's version and flags, the Python ABI and the Cython
 version.  Nothing else.
 
+The key also holds the libcellml and sympy versions (they shape the
+generated code) and, for ``-march=native`` builds, the host CPU.
+
 Concurrency: a build claims ``<key>.lock`` with ``fcntl.flock``; it builds in
-a temporary folder and ``os.replace``-s it to ``<key>/`` only when the module
-imported; a failed build is moved aside to ``<key>.failed-*`` and never seen
-as an entry.  A second process waiting on the lock finds the finished entry.
+a temporary folder, imports the new module in a *child process* (so a module
+that cannot load, e.g. ``undefined symbol: __gcov_merge_add`` from foreign
+CFLAGS, is never installed), writes the module's SHA-256 beside it and
+``os.replace``-s the folder to ``<key>/``.  A failed build is moved aside to
+``<key>.failed-*`` and never seen as an entry.  A second process waiting on
+the lock finds the finished entry.
+
+Healing: before a cached module is loaded, its bytes are checked against the
+stored SHA-256 (a truncated ``.so`` would otherwise kill the process with
+SIGBUS when mapped); a module that fails the check or fails to import is
+moved aside to ``<key>.bad-*`` and rebuilt once; if that fails too, a
+:class:`CompileError` says so.  ``myoforge cache info|clean`` shows and
+removes the leftovers (:func:`cache_report`, :func:`clean_cache`).
 """
 from __future__ import annotations
 
@@ -76,6 +89,33 @@ def generator_fingerprint() -> str:
     return h.hexdigest()
 
 
+def _version(dist: str) -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "absent"
+
+
+@lru_cache(maxsize=None)
+def host_cpu() -> str:
+    """The CPU model and feature flags (``-march=native`` code runs only where these match)."""
+    import platform
+
+    text = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("model name", "flags")):
+                    text += line
+                if line.strip() == "":
+                    break
+    except OSError:
+        pass
+    return platform.machine() + ":" + hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def cache_key(files, options: dict) -> str:
     """Key for a model built from ``files`` (paths) with ``options`` (JSON-able)."""
     import Cython
@@ -94,6 +134,9 @@ def cache_key(files, options: dict) -> str:
         "wrapper_cflags": DEFAULT_WRAPPER_CFLAGS,
         "python": sysconfig.get_config_var("EXT_SUFFIX") or sys.version,
         "cython": Cython.__version__,
+        "libcellml": _version("libcellml"),
+        "sympy": _version("sympy"),
+        "cpu": host_cpu() if any("native" in f for f in kernel_cflags()) else "",
     }, sort_keys=True).encode())
     return h.hexdigest()
 
@@ -145,13 +188,75 @@ def import_extension(module_name: str, path: Path):
 
 
 _loaded: dict = {}
+DIGEST = "module.sha256"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def verify_import(path: Path, module_name: str) -> str | None:
+    """Import the module at ``path`` in a child process: None if it loads, else what went wrong."""
+    code = ("import sys, importlib.machinery as m, importlib.util as u\n"
+            "l = m.ExtensionFileLoader(sys.argv[1], sys.argv[2])\n"
+            "s = u.spec_from_file_location(sys.argv[1], sys.argv[2], loader=l)\n"
+            "l.exec_module(u.module_from_spec(s))\n")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, module_name, str(path)], capture_output=True,
+                              text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        return "importing it took more than 120 s"
+    if proc.returncode == 0:
+        return None
+    if proc.returncode < 0:
+        return f"importing it killed the process ({_signal_name(-proc.returncode)})"
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else f"exit status {proc.returncode}"
+
+
+def _signal_name(sig: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(sig).name
+    except ValueError:
+        return f"signal {sig}"
+
+
+def _entry_problem(entry: Path, so: Path) -> str | None:
+    """Why a cached entry cannot be loaded as it stands (missing, damaged), or None."""
+    if not so.exists():
+        return "missing"
+    digest = entry / DIGEST
+    if not digest.exists():
+        return "it has no checksum (built by an older myoforge, or the entry is incomplete)"
+    if digest.read_text().strip() != _sha256(so):
+        return "its bytes do not match the checksum written when it was built (damaged or truncated)"
+    return None
+
+
+def _quarantine(root: Path, entry: Path, why: str) -> None:
+    import warnings
+
+    bad = root / f"{entry.name}.bad-{time.time_ns()}"
+    try:
+        os.replace(entry, bad)
+    except OSError:
+        shutil.rmtree(entry, ignore_errors=True)
+    warnings.warn(f"myoforge cache: the entry {entry} could not be used ({why}); moved aside to {bad.name} and "
+                  "rebuilt", stacklevel=3)
 
 
 def build_cached(key: str, module_name: str, write_sources) -> object:
     """Return the module for ``key`` from the cache, building it on a miss.
 
     ``write_sources(folder) -> (kernel_c_name, wrapper_pyx_name)`` writes the
-    generated files; it is called only on a miss.
+    generated files; it is called only on a miss.  A damaged entry is moved
+    aside and rebuilt once (see the module docstring).
     """
     if key in _loaded:
         return _loaded[key]
@@ -160,17 +265,34 @@ def build_cached(key: str, module_name: str, write_sources) -> object:
     entry = root / key
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     so = entry / f"{module_name}{suffix}"
-    if not so.exists():
+    for attempt in (1, 2):
         with open(root / f"{key}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:
-                if not so.exists():
+                problem = _entry_problem(entry, so)
+                if problem is not None and problem != "missing" and entry.exists():
+                    _quarantine(root, entry, problem)
+                if problem is not None:
                     _build_entry(root, entry, module_name, write_sources)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
-    module = import_extension(module_name, so)
-    _loaded[key] = module
-    return module
+        try:
+            module = import_extension(module_name, so)
+        except Exception as exc:  # noqa: BLE001 - ImportError and friends from a module that passed its check
+            if attempt == 2:
+                raise CompileError(f"the freshly built kernel module {so} cannot be imported: {exc}",
+                                   [str(so)]) from None
+            with open(root / f"{key}.lock", "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                try:
+                    if entry.exists():
+                        _quarantine(root, entry, f"import failed: {exc}")
+                finally:
+                    fcntl.flock(lock, fcntl.LOCK_UN)
+            continue
+        _loaded[key] = module
+        return module
+    raise AssertionError("unreachable")
 
 
 def _build_entry(root: Path, entry: Path, module_name: str, write_sources):
@@ -180,6 +302,12 @@ def _build_entry(root: Path, entry: Path, module_name: str, write_sources):
         so = compile_extension(tmp, module_name, kernel_c, wrapper_pyx)
         for f in tmp.glob("*.o"):
             f.unlink()
+        problem = verify_import(so, module_name)
+        if problem is not None:
+            raise CompileError(f"the built kernel module does not import ({problem}); it was not installed in the "
+                               "cache (unusual MYOFORGE_CFLAGS or CC?)", [sys.executable, "-c", "import", str(so)],
+                               problem)
+        (tmp / DIGEST).write_text(_sha256(so) + "\n")
         if entry.exists():  # a stale, incomplete folder: move it aside first
             shutil.move(str(entry), str(root / f"{entry.name}.stale-{time.time_ns()}"))
         os.replace(tmp, entry)
@@ -190,3 +318,69 @@ def _build_entry(root: Path, entry: Path, module_name: str, write_sources):
         except OSError:
             shutil.rmtree(tmp, ignore_errors=True)
         raise
+    for old in root.glob(f"{entry.name}.failed-*"):  # a success makes earlier failures of this key moot
+        shutil.rmtree(old, ignore_errors=True)
+
+
+LITTER = (".failed-", ".stale-", ".bad-", ".tmp-")
+
+
+def _lock_free(lock: Path) -> bool:
+    try:
+        with open(lock, "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(f, fcntl.LOCK_UN)
+        return True
+    except OSError:
+        return False
+
+
+def _size(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def cache_report() -> dict:
+    """What is in the cache: entries, their size, and leftovers by kind."""
+    root = cache_dir()
+    out = {"path": str(root), "entries": 0, "entry_bytes": 0, "litter": {k.strip(".-"): 0 for k in LITTER},
+           "litter_bytes": 0, "locks": 0}
+    if not root.exists():
+        return out
+    for p in root.iterdir():
+        kind = next((k for k in LITTER if k in p.name), None)
+        if kind is not None:
+            out["litter"][kind.strip(".-")] += 1
+            out["litter_bytes"] += _size(p)
+        elif p.suffix == ".lock":
+            out["locks"] += 1
+        elif p.is_dir():
+            out["entries"] += 1
+            out["entry_bytes"] += _size(p)
+    return out
+
+
+def clean_cache(everything: bool = False) -> list[str]:
+    """Remove leftovers (failed, stale, quarantined and abandoned temporary builds, free locks); with
+    ``everything``, every entry too.  A build in progress (its lock held) is left alone.  Returns the names removed."""
+    root = cache_dir()
+    removed = []
+    if not root.exists():
+        return removed
+    for p in sorted(root.iterdir()):
+        key = p.name.split(".", 1)[0]
+        lock = root / f"{key}.lock"
+        busy = lock.exists() and not _lock_free(lock)
+        is_litter = any(k in p.name for k in LITTER)
+        if busy and (".tmp-" in p.name or p.name == key):
+            continue
+        if is_litter or (everything and p.is_dir()):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            removed.append(p.name)
+    for lock in root.glob("*.lock"):
+        key = lock.name[:-5]
+        if (everything or not (root / key).exists()) and _lock_free(lock):
+            lock.unlink(missing_ok=True)
+            removed.append(lock.name)
+    return removed

@@ -13,6 +13,8 @@ files.  Missing imported files are found by the static scan instead.
 from __future__ import annotations
 
 import os
+import signal
+import sys
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +23,7 @@ import libcellml
 
 from .errors import CellMLError, Issue, UnsupportedModelError
 from .xmlscan import (CELLML_NAMESPACES, _namespace, _read_text, _xml_root, locate_math_issues, math_structure_issues,
-                      scan_imports)
+                      number_range_issues, scan_imports)
 
 
 @dataclass
@@ -159,6 +161,11 @@ def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
         bad_math += math_structure_issues(_read_text(imp), str(imp))
     if bad_math:
         raise CellMLError(f"{path}: malformed MathML", bad_math)
+    bad_numbers = number_range_issues(text, str(path))
+    for imp in imported:
+        bad_numbers += number_range_issues(_read_text(imp), str(imp))
+    if bad_numbers:
+        raise CellMLError(f"{path}: a number does not fit a double", bad_numbers)
     parser = libcellml.Parser(False)
     model = parser.parseModel(text)
     issues = [i for i in _collect(parser, str(path)) if i.level != "message"]
@@ -264,14 +271,78 @@ def _pass_unconverted(model, issues, validator, file):
     return notes + _collect(validator, file)
 
 
+def _signal_name(sig: int) -> str:
+    try:
+        return signal.Signals(sig).name
+    except ValueError:
+        return f"signal {sig}"
+
+
+def run_guarded(work, path, what: str = "libcellml") -> None:
+    """Run ``work(stage)`` in a forked child first, so that a crash inside libcellml cannot take the caller down.
+
+    libcellml 0.7 aborts (uncaught C++ exceptions) or segfaults on some
+    malformed files that pass its parser.  The child runs the same libcellml
+    stages; ``stage(name)`` reports how far it got.  If the child dies by a
+    signal, this raises a :class:`CellMLError` naming the file, the stage and
+    the signal (and libcellml's last words on stderr); if the child finishes
+    or raises a Python error, the caller then runs the stages itself and gets
+    the ordinary result or error.  ``MYOFORGE_NO_CRASH_GUARD=1`` switches the
+    guard off (half the libcellml time, no protection); so does a platform
+    without ``fork``."""
+    if os.environ.get("MYOFORGE_NO_CRASH_GUARD") == "1" or not hasattr(os, "fork"):
+        return
+    import tempfile
+
+    r, w = os.pipe()
+    with tempfile.TemporaryFile() as err:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the child: no return from here
+            try:
+                import faulthandler
+
+                faulthandler.disable()  # its dump would bury libcellml's own last words
+                os.close(r)
+                os.dup2(err.fileno(), 2)
+                work(lambda name: os.write(w, (name + "\n").encode()))
+            except BaseException:  # noqa: BLE001 - the parent reruns and reports it properly
+                pass
+            os._exit(0)
+        os.close(w)
+        with os.fdopen(r, "rb") as pipe:
+            stages = pipe.read().decode(errors="replace").split()
+        _, status = os.waitpid(pid, 0)
+        if not os.WIFSIGNALED(status):
+            return
+        err.seek(0)
+        said = [ln.strip() for ln in err.read().decode(errors="replace").splitlines() if ln.strip()]
+    stage = stages[-1] if stages else "parse"
+    last = f"; it said: {' / '.join(said[-2:])[:300]}" if said else ""
+    raise CellMLError(
+        f"{path}: {what} crashed (it died by {_signal_name(os.WTERMSIG(status))}) in its {stage} stage{last}. "
+        "myoforge ran that stage in a child process, so only the child died. The file is malformed in a way "
+        "libcellml does not check; check the equations of that stage (--strict shows the file as it stands), "
+        "and please report the file to libcellml")
+
+
 def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bool = False, values=None,
                   values_source: str = "") -> AnalysedModel:
     """Parse, validate and analyse; ``externals`` become analyser external variables.
 
     ``strict`` turns the lenient repairs off; ``values`` (``{component/variable:
-    number}``, e.g. from a parameter file) sets initial values before analysis."""
+    number}``, e.g. from a parameter file) sets initial values before analysis.
+    The libcellml stages run in a child process first (:func:`run_guarded`)."""
+    run_guarded(lambda stage: _analyse_model(path, externals, strict, values, values_source, stage), path)
+    return _analyse_model(path, externals, strict, values, values_source)
+
+
+def _analyse_model(path, externals=(), strict=False, values=None, values_source="", stage=lambda name: None):
+    stage("parse")
     model, files, version, warnings = parse_model(path, strict, values, values_source)
     path = Path(path)
+    stage("validate")
     validator = libcellml.Validator()
     validator.validateModel(model)
     v_issues = _collect(validator, str(path))
@@ -284,6 +355,7 @@ def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bo
         raise CellMLError(f"{path}: the model is not valid CellML", v_errors)
     warnings += [i for i in v_issues if i.level == "warning"]
 
+    stage("analyse")
     analyser = libcellml.Analyser()
     for qname in externals:
         var = find_variable(model, qname, str(path))

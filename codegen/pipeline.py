@@ -172,8 +172,11 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
     if not path.exists():
         raise CellMLError(f"CellML file not found: {path}")
     files = model_files(path)
-    key = build.cache_key(files, options_of(inputs, parameters, outputs, passes, strict, parameter_file))
-    module_name = f"{module_name_for(path.stem)}_{key[:12]}"
+    stem = module_name_for(path.stem)
+    # the name is part of the key: equal files under two names are two entries, not one rebuilt on every call
+    key = build.cache_key(files, {**options_of(inputs, parameters, outputs, passes, strict, parameter_file),
+                                  "module": stem})
+    module_name = f"{stem}_{key[:12]}"
 
     def write_sources(folder):
         src = generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file)

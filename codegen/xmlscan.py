@@ -5,6 +5,7 @@ list of files to hash) imports nothing heavy.
 """
 from __future__ import annotations
 
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -35,7 +36,7 @@ def _read_text(path: Path) -> str:
 
 
 def _xml_root(path: Path, text: str) -> ET.Element:
-    if "<!ENTITY" in text:
+    if "<!ENTITY" in _mask(text):
         raise CellMLError(
             f"{path}: the file declares XML entities; myoforge refuses them "
             "(entity expansion and external entities are a security risk)"
@@ -212,4 +213,82 @@ def math_structure_issues(text: str, file: str) -> list:
     for node in nodes:
         if node.tag == "math":
             check(node)
+    return out
+
+
+_COMMENT = re.compile(r"<!--.*?-->", re.S)
+_CN = re.compile(r"<cn\b([^>]*)>(.*?)</cn\s*>", re.S)
+_NUMBER_ATTR = re.compile(r"\b(initial_value|exponent|multiplier)\s*=\s*(\"[^\"]*\"|'[^']*')")
+_COMPONENT_OPEN = re.compile(r"<(?:\w+:)?component\b[^>]*?\bname\s*=\s*[\"']([^\"']*)[\"']")
+_NAME_ATTR = re.compile(r"\bname\s*=\s*[\"']([^\"']*)[\"']")
+_FLOAT_TEXT = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+_TINY = 2.2250738585072014e-308  # the smallest normal double: below it C's strtod reports ERANGE
+
+
+def _mask(text: str) -> str:
+    return _COMMENT.sub(lambda m: re.sub(r"[^\n]", " ", m.group(0)), text)
+
+
+def _out_of_range(literal: str, tiny_ok: bool = False) -> str | None:
+    """Why a decimal literal is not a finite double, or None.
+
+    Too large is always refused (it would be infinite).  Too small (rounds to
+    0, or to a subnormal) is refused unless ``tiny_ok``: in MathML, where
+    libcellml's analyser converts it with ``std::stod``, which throws on it;
+    an initial value that small is read by other code and is just the nearest
+    double (a real model has 4.7e-320)."""
+    s = literal.strip()
+    if not _FLOAT_TEXT.match(s):
+        return None  # not a plain number (a variable name in an attribute, say): libcellml judges it
+    v = float(s)
+    mantissa = re.split(r"[eE]", s)[0]
+    if v in (float("inf"), float("-inf")):
+        return "is too large for a double (it would be infinite)"
+    if not tiny_ok and ((v == 0.0 and re.search(r"[1-9]", mantissa)) or 0.0 < abs(v) < _TINY):
+        return "is too small for a double (it would underflow; libcellml's analyser aborts on it)"
+    return None
+
+
+def number_range_issues(text: str, file: str) -> list:
+    """Number literals that do not fit a double: ``<cn>1e400</cn>``, ``1e-400``, ``initial_value="1e400"``.
+
+    libcellml 0.7 converts numbers with C++ ``std::stod``, which throws an
+    uncaught ``std::out_of_range`` on these and aborts the process (and an
+    infinite constant would give silently wrong results), so they are refused
+    here, with the file, line, component and variable, before libcellml sees them."""
+    masked = _mask(text)
+    comps = [(m.start(), m.group(1)) for m in _COMPONENT_OPEN.finditer(masked)]
+
+    def where(pos):
+        comp = ""
+        for start, name in comps:
+            if start > pos:
+                break
+            comp = name
+        return masked.count("\n", 0, pos) + 1, comp
+
+    out = []
+    for m in _CN.finditer(masked):
+        attrs, body = m.group(1), m.group(2)
+        if "e-notation" in attrs and "<sep" in body:
+            mant, _, rest = body.partition("<sep")
+            exp = rest.split(">", 1)[1] if ">" in rest else ""
+            literal = f"{mant.strip()}e{exp.strip()}"
+        elif re.search(r"type\s*=\s*[\"'](rational|complex)", attrs) or "<" in body:
+            continue
+        else:
+            literal = body
+        why = _out_of_range(literal)
+        if why:
+            line, comp = where(m.start())
+            out.append(Issue("error", f"the number {literal.strip()} {why}", file, comp, "", line))
+    for tag in re.finditer(r"<[^!?/][^>]*>", masked):
+        for m in _NUMBER_ATTR.finditer(tag.group(0)):
+            value = m.group(2)[1:-1]
+            why = _out_of_range(value, tiny_ok=True)
+            if why:
+                line, comp = where(tag.start())
+                name = _NAME_ATTR.search(tag.group(0))
+                variable = name.group(1) if name and m.group(1) == "initial_value" else ""
+                out.append(Issue("error", f"{m.group(1)} {value} {why}", file, comp, variable, line))
     return out

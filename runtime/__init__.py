@@ -7,7 +7,7 @@ from .cell import simulate
 from .errors import IntegrationError, ModelNotFoundError
 from .kernels import Kernel, bundled_names, load_bundled
 from .protocols import Builtin, Constant, Function, OpenPulseTrain, PulseTimes, PulseTrain, parse_protocol
-from .results import CellResult
+from .results import CellResult, SavedResult, load_result
 
 __all__ = ["simulate", "IntegrationError", "ModelNotFoundError", "Kernel", "bundled_names", "load_bundled",
            "Builtin", "Constant", "Function", "OpenPulseTrain", "PulseTimes", "PulseTrain", "parse_protocol",

@@ -137,6 +137,15 @@ class FibreParameters:
     stimulus_node: str | int = "end"  # "end" (node 0), "centre" (the neuromuscular junction) or an index
 
     def n_nodes(self) -> int:
+        for name in ("length", "dx", "Am", "sigma_i", "sigma_e", "stimulus_duration"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"the fibre's {name} must be positive and finite, got {v!r}")
+        if not np.isfinite(self.stimulus_current):
+            raise ValueError(f"the fibre's stimulus_current must be finite, got {self.stimulus_current!r}")
+        if self.length / self.dx > 10_000_000:
+            raise ValueError(f"length / dx = {self.length / self.dx:.3g} nodes (more than 10^7): increase dx (--dx) or "
+                             "shorten the fibre (--length)")
         n = self.length / self.dx
         if abs(n - round(n)) > 1e-9 * max(n, 1.0):
             raise ValueError(f"the grid spacing {self.dx} mm does not divide the length {self.length} mm")
@@ -225,6 +234,7 @@ class FibreResult:
     stimulus_times: np.ndarray
     settings: dict
     stats: dict = field(default_factory=dict)
+    y_final: np.ndarray | None = None  # (states, nodes) at the end: to continue the fibre from here
 
     def propagated_peak(self, exclude_mm: float = 2.0) -> float:
         """Median over nodes farther than ``exclude_mm`` from the stimulus of each node's peak V (the stimulated node itself overshoots)."""
@@ -255,7 +265,8 @@ class FibreResult:
         return abs(self.x[i] - self.x[self.stimulus_node]) / t
 
     def save(self, path):
-        """NPZ with every array (murf states as ``murf:<name>``) and the settings as JSON."""
+        """NPZ with every array (murf states as ``murf:<name>``) and the settings as JSON, written
+        atomically (an interrupted write keeps the previous file); returns the path."""
         import json
 
         arrays = {"x": self.x, "t": self.t, "V": self.V, "phi_e": self.phi_e, "t_murf": self.t_murf,
@@ -268,7 +279,10 @@ class FibreResult:
             arrays[f"probe:{i}:V"] = vp
         meta = {"model": self.model, "stimulus_node": self.stimulus_node, "settings": self.settings,
                 "stats": self.stats}
-        np.savez_compressed(path, meta=np.array(json.dumps(meta, default=float)), **arrays)
+        from .io import atomic_write, checked_target
+
+        return atomic_write(checked_target(path, (".npz",)),
+                            lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta, default=float)), **arrays))
 
 
 class Fibre:
@@ -420,6 +434,15 @@ class Fibre:
         per-step samples after the diffusion step, refined by a parabola
         through the three rates around the maximum."""
         k, pr, dt = self.kernel, self.params, self.dt
+        from .cell import _check_number, _check_size
+
+        _check_number("duration", duration, positive=True)
+        _check_number("dt_record", dt_record, positive=True)
+        _check_number("dt_murf", dt_murf, positive=True)
+        _check_size(8 * self.n * (2 * duration / dt_record + len(self.roles.recorded) * duration / dt_murf),
+                    f"recording {self.n} nodes over {duration:g} ms", "dt_record (--dt-record) or dt_murf")
+        if not np.all(np.isfinite(np.asarray(firing_times, dtype=float))):
+            raise ValueError("firing times must be finite")
         n_steps = int(round(duration / dt))
         if abs(n_steps * dt - duration) > 1e-9 * max(duration, 1.0) or n_steps < 1:
             raise ValueError(f"dt = {dt} ms must divide the duration {duration} ms")
@@ -567,7 +590,7 @@ class Fibre:
             t_murf=np.array(murf_t), murf={name: np.array([m[i] for m in murf]) for i, name in enumerate(self.roles.recorded)},
             activation_time=act, peak_V=peak, probes={p: (np.array(probe_t), np.array([v[i] for v in probe_V]))
                                                       for i, p in enumerate(probes)},
-            stimulus_node=self.stim_node, stimulus_times=firing, settings=settings, stats=stats,
+            stimulus_node=self.stim_node, stimulus_times=firing, settings=settings, stats=stats, y_final=Y.copy(),
         )
 
 
@@ -598,7 +621,9 @@ class MURF:
 def run_murfs(murfs, processes: int | None = None, progress: bool = True) -> list:
     """Run several MURFs, over ``processes`` worker processes (default: CPU count; 1 runs in this process).
 
-    Returns their :class:`FibreResult` in the order given (``result.murf`` holds A_1 and A_2 every dt_murf)."""
+    Returns their :class:`FibreResult` in the order given (``result.murf`` holds A_1 and A_2 every dt_murf).
+    A worker that dies (killed, out of memory) does not hang the run: the MURFs that had not finished are
+    named in the :class:`IntegrationError` raised."""
     import os
     import sys
 
@@ -617,12 +642,25 @@ def run_murfs(murfs, processes: int | None = None, progress: bool = True) -> lis
             report(i + 1)
         return results
     import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")  # no fork of a process that may hold threads (BLAS, matplotlib)
-    with ctx.Pool(min(processes, len(murfs))) as pool:
-        for done, (i, r) in enumerate(pool.imap_unordered(_indexed, list(enumerate(murfs))), 1):
-            results[i] = r
-            report(done)
+    with ProcessPoolExecutor(min(processes, len(murfs)), mp_context=ctx) as pool:
+        futures = {pool.submit(_indexed, (i, m)): i for i, m in enumerate(murfs)}
+        try:
+            for done, fut in enumerate(as_completed(futures), 1):
+                i, r = fut.result()
+                results[i] = r
+                report(done)
+        except BrokenProcessPool:
+            missing = [i for i in range(len(murfs)) if results[i] is None]
+            for f in futures:
+                f.cancel()
+            raise IntegrationError(
+                f"a MURF worker process died (killed, or out of memory) while MURFs {', '.join(map(str, missing))} "
+                f"(of {len(murfs)}; {murfs[missing[0]].model} first) had not finished; the others finished. "
+                "Rerun with fewer processes, or processes=1 to see the failure in this process") from None
     return results
 
 

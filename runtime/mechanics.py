@@ -166,6 +166,14 @@ def _material_numpy(mat: MuscleMaterial, F, p, a0, A1, A2):
 
 # -- the problem ---------------------------------------------------------------
 
+class SeriesError(IntegrationError):
+    """A step of :meth:`Mechanics.quasi_static_series` failed; ``forces`` and ``solution`` hold the steps before it."""
+
+    def __init__(self, message, forces, solution, step):
+        super().__init__(message)
+        self.forces, self.solution, self.step = forces, solution, step
+
+
 @dataclass
 class Solution:
     u: np.ndarray            # (n_nodes, 3)
@@ -375,13 +383,30 @@ class Mechanics:
         Newton with the consistent tangent and backtracking on the residual norm; converged when
         the free residual's max norm is below ``tol`` (relative to the first step's, with an absolute floor)."""
         m = self.mesh
+        if int(load_steps) != load_steps or load_steps < 1:
+            raise ValueError(f"load_steps must be a positive integer, got {load_steps!r}")
+        if not (np.isfinite(tol) and tol > 0) or int(max_newton) != max_newton or max_newton < 1:
+            raise ValueError(f"tol must be positive and max_newton a positive integer, got {tol!r}, {max_newton!r}")
         u = np.zeros((m.n_nodes, 3)) if u0 is None else np.array(u0, dtype=float)
         p = np.zeros(m.n_pressure) if p0 is None else np.array(p0, dtype=float)
+        if u.shape != (m.n_nodes, 3) or p.shape != (m.n_pressure,):
+            raise ValueError(f"u0 must have shape ({m.n_nodes}, 3) and p0 ({m.n_pressure},)")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(p))):
+            raise ValueError("u0 and p0 must be finite")
+        if not (np.all(np.isfinite(self.A1)) and np.all(np.isfinite(self.A2))):
+            raise ValueError("the activation (A_1, A_2) has non-finite values")
         dof_fixed, target = [], []
         for nodes, comp, value in fixed:
             nodes = np.asarray(nodes, dtype=np.int64)
+            if comp not in (0, 1, 2):
+                raise ValueError(f"a prescribed displacement component must be 0, 1 or 2 (x, y, z), got {comp!r}")
+            if nodes.size and (nodes.min() < 0 or nodes.max() >= m.n_nodes):
+                raise ValueError(f"prescribed node indices must be in [0, {m.n_nodes}), got {nodes.min()}..{nodes.max()}")
+            value = np.asarray(value, dtype=float)
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"prescribed displacements (component {comp}) must be finite")
             dof_fixed.append(3 * nodes + comp)
-            target.append(np.broadcast_to(np.asarray(value, dtype=float), nodes.shape))
+            target.append(np.broadcast_to(value, nodes.shape))
         dof_fixed = np.concatenate(dof_fixed) if dof_fixed else np.zeros(0, np.int64)
         target = np.concatenate(target) if target else np.zeros(0)
         dof_fixed, first = np.unique(dof_fixed, return_index=True)
@@ -458,7 +483,10 @@ class Mechanics:
     def quasi_static_series(self, activations, fixed, reaction_nodes, load_steps: int = 1, progress: bool = False,
                             **options):
         """Solve for each (A_1, A_2) of ``activations`` in turn, each from the previous solution; returns
-        (reaction forces (m, 3) on ``reaction_nodes``, the last :class:`Solution`)."""
+        (reaction forces (m, 3) on ``reaction_nodes``, the last :class:`Solution`).
+
+        If a step fails, the :class:`SeriesError` raised carries what was solved before it
+        (``.forces``, ``.solution``, ``.step``), so the work is not lost."""
         import sys
 
         show = progress and sys.stderr.isatty()
@@ -467,7 +495,13 @@ class Mechanics:
         activations = list(activations)
         for i, (A1, A2) in enumerate(activations):
             self.set_activation(A1, A2)
-            sol = self.solve(fixed, u0=u, p0=p, load_steps=load_steps, activation_ramp=False, **options)
+            try:
+                sol_i = self.solve(fixed, u0=u, p0=p, load_steps=load_steps, activation_ramp=False, **options)
+            except IntegrationError as exc:
+                raise SeriesError(f"step {i} of {len(activations)} of the quasi-static series failed ({exc}); "
+                                  f"the {i} steps before it are in .forces and .solution", np.array(forces), sol,
+                                  i) from exc
+            sol = sol_i
             u, p = sol.u, sol.p
             forces.append(self.reaction_force(u, p, reaction_nodes))
             if show:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,22 +45,33 @@ class CellResult:
     def final_state(self) -> np.ndarray:
         return self.states[-1].copy()
 
-    def to_npz(self, path) -> None:
-        k = self.kernel
-        np.savez(path, t=self.t, states=self.states, outputs=self.outputs, inputs=self.inputs,
-                 parameters=self.parameters,
-                 state_names=np.array(k.state_names), output_names=np.array(k.output_names),
-                 input_names=np.array(k.input_names), parameter_names=np.array(k.parameter_names),
-                 units=np.array([self.units(n) for n in self.names()]), names=np.array(self.names()))
+    def to_npz(self, path) -> "Path":
+        """Write every array by name (atomically: an interrupted write keeps the previous file); returns the path."""
+        from .io import atomic_write, checked_target
 
-    def to_csv(self, path) -> None:
+        k = self.kernel
+        arrays = dict(t=self.t, states=self.states, outputs=self.outputs, inputs=self.inputs,
+                      parameters=self.parameters,
+                      state_names=np.array(k.state_names), output_names=np.array(k.output_names),
+                      input_names=np.array(k.input_names), parameter_names=np.array(k.parameter_names),
+                      units=np.array([self.units(n) for n in self.names()]), names=np.array(self.names()),
+                      model=np.array(k.name), voi_name=np.array(k.voi_name), stats=np.array(json.dumps(self.stats, default=str)))
+        return atomic_write(checked_target(path, (".npz",)), lambda f: np.savez(f, **arrays))
+
+    def to_csv(self, path) -> "Path":
+        """One column per variable, headed ``name [units]`` (atomically, as :meth:`to_npz`); returns the path."""
+        from .io import atomic_write, checked_target
+
         names = self.names()
-        with open(path, "w", newline="") as f:
+        data = np.column_stack([self.t, self.states, self.outputs, self.inputs])
+
+        def write(f):
             w = csv.writer(f)
             w.writerow([f"{n} [{self.units(n)}]" for n in names])
-            data = np.column_stack([self.t, self.states, self.outputs, self.inputs])
             for row in data:
                 w.writerow([repr(float(x)) for x in row])
+
+        return atomic_write(checked_target(path, (".csv",)), write, text=True)
 
     def summary(self, voltage: str | None = None, extra: str | None = None) -> str:
         """One line: peak of ``voltage`` (default: the first state named like a potential) and its time."""
@@ -77,3 +89,51 @@ class CellResult:
         line += (f"; {s.get('backend', '?')}: {s.get('steps', 0)} steps, {s.get('rhs_evaluations', 0)} RHS, "
                  f"{s.get('jacobian_evaluations', 0)} Jacobian evaluations, {s.get('cpu_seconds', 0):.3f} s CPU")
         return line
+
+
+@dataclass
+class SavedResult:
+    """A cell result read back from ``CellResult.to_npz``: columns by name, units, stats (no kernel needed)."""
+
+    model: str
+    voi_name: str
+    t: np.ndarray
+    states: np.ndarray
+    outputs: np.ndarray
+    inputs: np.ndarray
+    parameters: np.ndarray
+    state_names: tuple
+    output_names: tuple
+    input_names: tuple
+    parameter_names: tuple
+    unit_of: dict
+    stats: dict
+
+    def names(self) -> list[str]:
+        return [self.voi_name, *self.state_names, *self.output_names, *self.input_names]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name in (self.voi_name, "t", "time"):
+            return self.t
+        for names, arr in ((self.state_names, self.states), (self.output_names, self.outputs),
+                           (self.input_names, self.inputs)):
+            if name in names:
+                return arr[:, names.index(name)]
+        raise KeyError(f"no variable '{name}' in this result; it has {', '.join(self.names())}")
+
+    def units(self, name: str) -> str:
+        return self.unit_of[name]
+
+
+def load_result(path) -> SavedResult:
+    """Read a ``.npz`` written by :meth:`CellResult.to_npz` (``myoforge simulate-cell --save out.npz``)."""
+    with np.load(path, allow_pickle=False) as z:
+        names = [str(n) for n in z["names"]]
+        get = (lambda key, default: z[key] if key in z.files else default)
+        return SavedResult(
+            model=str(get("model", "")), voi_name=str(get("voi_name", names[0])), t=z["t"], states=z["states"],
+            outputs=z["outputs"], inputs=z["inputs"], parameters=z["parameters"],
+            state_names=tuple(str(n) for n in z["state_names"]), output_names=tuple(str(n) for n in z["output_names"]),
+            input_names=tuple(str(n) for n in z["input_names"]),
+            parameter_names=tuple(str(n) for n in z["parameter_names"]),
+            unit_of=dict(zip(names, (str(u) for u in z["units"]))), stats=json.loads(str(get("stats", "{}"))))

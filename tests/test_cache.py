@@ -85,3 +85,95 @@ def test_failed_compile_leaves_no_entry(tmp_path, monkeypatch):
     assert "-fno-such-flag-exists" in str(info.value) and info.value.output
     dirs = [d.name for d in tmp_path.iterdir() if d.is_dir()]
     assert all(".failed-" in d for d in dirs)
+
+
+# -- a damaged cache heals itself (hardening issue, item 2) -------------------------------------------
+
+def _entry(cache):
+    entries = [d for d in Path(cache).iterdir() if d.is_dir() and "." not in d.name]
+    assert len(entries) == 1
+    return entries[0], next(entries[0].glob("*.so"))
+
+
+def _run_child(code, cache):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MYOFORGE_CACHE_DIR": str(cache)}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+
+
+COMPILE_AND_RUN = (f"from myoforge.codegen import compile_model\nimport numpy as np\n"
+                   f"m = compile_model({str(MODEL)!r}, inputs=['membrane/i_stim'])\n"
+                   "print(m.rhs(0.0, np.array([-65.0, 0.3]), m.default_parameters(), np.array([5.0]))[0])\n")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "random"])
+def test_a_damaged_cached_module_is_quarantined_and_rebuilt(tmp_path, damage):
+    """A truncated .so used to kill the process with SIGBUS; an empty or random one gave an ImportError
+    on every later run.  Now each run after the damage gets the right answer, and the damaged entry is
+    moved aside (.bad-*)."""
+    first = _run_child(COMPILE_AND_RUN, tmp_path)
+    assert first.returncode == 0, first.stderr
+    entry, so = _entry(tmp_path)
+    data = so.read_bytes()
+    so.write_bytes({"truncated": data[: len(data) // 3], "empty": b"", "random": os.urandom(len(data))}[damage])
+    for _ in range(2):
+        again = _run_child(COMPILE_AND_RUN, tmp_path)
+        assert again.returncode == 0, again.stderr
+        assert again.stdout == first.stdout
+    assert len(list(tmp_path.glob("*.bad-*"))) == 1
+    assert _entry(tmp_path)[1].read_bytes() != b""
+
+
+def test_a_module_that_cannot_import_is_never_installed(tmp_path, monkeypatch):
+    """MYOFORGE_CFLAGS with -fprofile-arcs links a module with an undefined gcov symbol: the build imports
+    it in a child first and refuses to install it."""
+    monkeypatch.setenv("MYOFORGE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("MYOFORGE_CFLAGS", "-O1 -fprofile-arcs")
+    with pytest.raises(CompileError, match="does not import") as info:
+        compile_model(MODEL, inputs=["membrane/i_stim"])
+    assert "gcov" in str(info.value)
+    assert not [d for d in tmp_path.iterdir() if d.is_dir() and "." not in d.name]
+
+
+def test_equal_files_under_two_names_are_two_entries_built_once(tmp_path, monkeypatch):
+    monkeypatch.setenv("MYOFORGE_CACHE_DIR", str(tmp_path / "cache"))
+    a, b = tmp_path / "a.cellml", tmp_path / "b.cellml"
+    a.write_text(MODEL.read_text())
+    b.write_text(MODEL.read_text())
+    for _ in range(2):
+        for f in (a, b):
+            build._loaded.clear()
+            compile_model(f)
+    names = sorted(p.name for p in (tmp_path / "cache").iterdir() if not p.name.endswith(".lock"))
+    assert len(names) == 2 and not [n for n in names if "." in n], names
+
+
+def test_the_key_holds_the_library_versions_and_the_cpu(monkeypatch):
+    base = _key()
+    monkeypatch.setattr(build, "_version", lambda dist: "0.0-other")
+    assert _key() != base
+    monkeypatch.undo()
+    monkeypatch.setattr(build, "host_cpu", lambda: "another-cpu")
+    assert _key() != base
+
+
+def test_cache_info_and_clean(tmp_path, monkeypatch):
+    from myoforge.cli import main
+
+    monkeypatch.setenv("MYOFORGE_CACHE_DIR", str(tmp_path))
+    build._loaded.clear()
+    compile_model(MODEL, inputs=["membrane/i_stim"])
+    for litter in ("k.failed-1", "k.stale-2", "k.bad-3", "k.tmp-abc"):
+        (tmp_path / litter).mkdir()
+        (tmp_path / litter / "x.c").write_text("junk")
+    (tmp_path / "k.lock").write_text("")
+    r = build.cache_report()
+    assert r["entries"] == 1 and sum(r["litter"].values()) == 4
+    assert main(["cache", "info"]) == 0
+    assert main(["cache", "clean"]) == 0
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert len([n for n in left if not n.endswith(".lock")]) == 1 and "k.lock" not in left
+    assert main(["cache", "clean", "--all"]) == 0
+    assert not [p for p in tmp_path.iterdir()]

@@ -488,3 +488,27 @@ def test_fibre_count_matches_the_volume_over_fibre_length():
     fb = grow_fibres(mm, 1.0, 6.25)
     volume = Mechanics(mm.mesh, MuscleMaterial(c1=2.0, c2=3.0, A2_max=1.0)).volume
     assert abs(len(fb) * 1.0 ** 2 / (volume / fb.length.mean()) - 1.0) < 0.03
+
+
+def test_an_inverted_user_mesh_and_an_oversized_grid_are_refused_before_growth(tmp_path):
+    """build-muscle used to accept an inverted mesh that Mechanics refuses, and gp_spacing_mm = 0.001 ran
+    231 s into a MemoryError: both are refused at once, naming the element / the key and the estimate."""
+    import time
+
+    from myoforge.runtime.fem import VTK_HEX27, element_volumes
+
+    m = box_mesh((4.0, 2.0, 6.0), (2, 1, 2))
+    assert np.allclose(element_volumes(m), 12.0)
+    inverted = m.elements.copy()
+    inverted[3] = inverted[3].reshape(3, 3, 3)[:, :, ::-1].reshape(27)  # mirror element 3 in xi_1
+    labels = np.array([0, 1, 0, 1])
+    meshio.Mesh(m.nodes, [("hexahedron27", inverted[:, VTK_HEX27])], cell_data={"compartment": [labels]}).write(
+        tmp_path / "inv.vtu")
+    (tmp_path / "inv.toml").write_text('[mesh]\nfile = "inv.vtu"\nlabels = "compartment"\n[motor_units]\ncount = 1\n')
+    with pytest.raises(ConfigError, match=r"inv.toml: \[mesh\]: element\(s\) 3 are inverted"):
+        build_muscle(tmp_path / "inv.toml")
+    (tmp_path / "fine.toml").write_text("[fibres]\ngp_spacing_mm = 0.001\n")
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match=r"\[fibres\] gp_spacing_mm: about .* mechanical grid points"):
+        build_muscle(tmp_path / "fine.toml")
+    assert time.perf_counter() - t0 < 30

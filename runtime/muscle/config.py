@@ -321,11 +321,33 @@ class MuscleStructure:
     timings: dict
 
 
+MAX_GRID_POINTS = 20_000_000  # about 1.5 GB of grid points and indices
+
+
+def _check_mesh_and_size(cfg, mm: MuscleMesh):
+    """Refuse an inverted mesh (as the mechanics would, but before any fibre is grown) and a fibre
+    configuration whose grid points would not fit in memory (estimated from the mesh volume)."""
+    from ..fem import element_volumes
+
+    vol = element_volumes(mm.mesh)
+    bad = np.flatnonzero(~(vol > 0))
+    if bad.size:
+        raise cfg._err("[mesh]", f"element(s) {', '.join(map(str, bad[:10]))} are inverted or degenerate (non-positive "
+                       "Jacobian at a Gauss point): check the node order (27-node hexahedra, VTK order)")
+    D, gp = cfg.diameter_um / 1000.0, cfg.gp_spacing_mm
+    estimate = float(vol.sum()) / (D * D * gp)
+    if estimate > MAX_GRID_POINTS:
+        raise cfg._err("[fibres] gp_spacing_mm", f"about {estimate:.3g} mechanical grid points (mesh volume "
+                       f"{vol.sum():.4g} mm^3 / (diameter^2 x gp_spacing)), more than {MAX_GRID_POINTS:.0e}: increase "
+                       "gp_spacing_mm or diameter_um")
+
+
 def build_muscle(config: MuscleConfig | str | Path) -> MuscleStructure:
     """Mesh, fibres, motor-unit sizes, types and territories from a configuration (or its path)."""
     cfg = config if isinstance(config, MuscleConfig) else MuscleConfig.from_toml(config)
     t0 = time.perf_counter()
     mm = cfg.build_mesh()
+    _check_mesh_and_size(cfg, mm)
     t1 = time.perf_counter()
     try:
         fibres = grow_fibres(mm, cfg.diameter_um / 1000.0, cfg.gp_spacing_mm, cfg.tolerance, seeding=cfg.seeding)

@@ -8,6 +8,7 @@
                             [--firing-times T1,T2,...] [--split godunov|strang] [--save out.npz] [--plot out.png]
     myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
     myoforge build-muscle CONFIG.toml --out DIR [--plot-units 1,5,10]
+    myoforge cache info | clean [--all]
 
 Every command that reads a CellML file takes ``--strict`` (no lenient
 repairs) and ``--parameter-file values.toml`` (values for variables the model
@@ -19,8 +20,42 @@ there is one) and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (``myoforge: error: argument --x: ...``) and exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"myoforge: error: {message} (see '{self.prog} --help')\n")
+
+
+def _number(kind: str, integer: bool = False):
+    """An argparse type: a finite number that is ``positive``, ``nonnegative`` or ``any``."""
+    def parse(text):
+        try:
+            v = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{'an integer' if integer else 'a number'} expected, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+        if kind == "positive" and v <= 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+        if kind == "nonnegative" and v < 0:
+            raise argparse.ArgumentTypeError(f"must be zero or positive, got {text!r}")
+        return v
+    parse.__name__ = f"{kind} {'integer' if integer else 'number'}"
+    return parse
+
+
+def _times(text):
+    """--firing-times: finite, non-negative times, at least one."""
+    parts = [v.strip() for v in text.replace(";", ",").split(",") if v.strip()]
+    if not parts:
+        raise argparse.ArgumentTypeError("give at least one time, e.g. 0 or 0,50,100")
+    return [_number("nonnegative")(v) for v in parts]
 
 
 def _source(parser):
@@ -89,11 +124,21 @@ def _load_kernel(model: str, roles, strict=False, parameter_file=None):
     return Kernel(compile_model(model, *roles, strict=strict, parameter_file=parameter_file))
 
 
+def _check_targets(args, save_suffixes):
+    """--save and --plot are checked before the simulation, not after it."""
+    from myoforge.runtime.io import checked_target
+
+    if args.save:
+        checked_target(args.save, save_suffixes, "--save")
+    if args.plot:
+        checked_target(args.plot, (".png", ".pdf", ".svg"), "--plot")
+
+
 def _write_outputs(args, save, plot) -> int:
     """``--save`` and ``--plot`` of the simulate commands: ``save(path)``, ``plot(path)``."""
     if args.save:
-        save(args.save)
-        print(f"saved {args.save}")
+        written = save(args.save)
+        print(f"saved {written}")
     if args.plot:
         plot(args.plot)
         print(f"plot written to {args.plot}")
@@ -103,6 +148,7 @@ def _write_outputs(args, save, plot) -> int:
 def _cmd_simulate_cell(args):
     from myoforge.runtime import parse_protocol, simulate
 
+    _check_targets(args, (".npz", ".csv"))
     kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file)
     inputs = {}
     if args.protocol and args.protocol != "builtin":
@@ -120,7 +166,7 @@ def _cmd_simulate_cell(args):
 
         plot_cell(result, path)
 
-    return _write_outputs(args, result.to_csv if str(args.save).endswith(".csv") else result.to_npz, plot)
+    return _write_outputs(args, result.to_csv if str(args.save).lower().endswith(".csv") else result.to_npz, plot)
 
 
 def _cmd_simulate_fibre(args):
@@ -128,9 +174,14 @@ def _cmd_simulate_fibre(args):
 
     from myoforge.runtime.fibre import simulate_fibre
 
+    _check_targets(args, (".npz",))
     kernel = _load_kernel(args.model, ((), (), ()), args.strict, args.parameter_file)
-    stim = args.stimulus if args.stimulus in ("end", "centre", "center") else int(args.stimulus)
-    firing = [float(v) for v in args.firing_times.replace(";", ",").split(",") if v.strip()]
+    stim = args.stimulus
+    if stim not in ("end", "centre", "center"):
+        if not stim.isdigit():
+            raise ValueError(f"--stimulus must be end, centre or a node index, got {stim!r}")
+        stim = int(stim)
+    firing = args.firing_times
     theta = {"implicit-euler": 1.0, "crank-nicolson": 0.5}[args.diffusion]
     result = simulate_fibre(kernel, args.duration, length=args.length, dx=args.dx, stimulus=stim,
                             firing_times=firing, dt=args.dt, splitting=args.split, theta=theta,
@@ -194,8 +245,24 @@ def _cmd_check(args):
     return 0
 
 
+def _cmd_cache(args):
+    from myoforge.codegen import build
+
+    if args.action == "clean":
+        removed = build.clean_cache(everything=args.all)
+        print(f"removed {len(removed)} item(s) from {build.cache_dir()}")
+        return 0
+    r = build.cache_report()
+    litter = ", ".join(f"{n} {k}" for k, n in r["litter"].items() if n) or "none"
+    print(f"cache: {r['path']}")
+    print(f"  {r['entries']} compiled model(s), {r['entry_bytes'] / 1e6:.1f} MB")
+    print(f"  leftovers: {litter} ({r['litter_bytes'] / 1e6:.1f} MB); {r['locks']} lock file(s)")
+    print("  'myoforge cache clean' removes the leftovers; 'myoforge cache clean --all' empties the cache")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="myoforge", description="CellML models to compiled kernels and simulations")
+    p = _Parser(prog="myoforge", description="CellML models to compiled kernels and simulations")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("info", help="describe a CellML model")
@@ -216,14 +283,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate-cell", help="simulate one cell")
     s.add_argument("model", help="bundled model name (e.g. shorten_fast) or a CellML file")
-    s.add_argument("--duration", type=float, required=True, help="in the model's time units (ms for Shorten)")
-    s.add_argument("--dt-out", type=float, default=None, help="output interval (default: duration/20000)")
+    s.add_argument("--duration", type=_number("positive"), required=True, help="in the model's time units (ms for Shorten)")
+    s.add_argument("--dt-out", type=_number("positive"), default=None, help="output interval (default: duration/20000)")
     s.add_argument("--protocol", default="builtin",
                    help="builtin | constant:A | pulses:A,WIDTH,PERIOD[,START[,COUNT]] | times:A,WIDTH,T1;T2;...")
     s.add_argument("--protocol-input", default=None, help="input the protocol drives (default: the first)")
-    s.add_argument("--rtol", type=float, default=1e-6)
-    s.add_argument("--atol", type=float, default=1e-8)
-    s.add_argument("--max-step", type=float, default=0.0)
+    s.add_argument("--rtol", type=_number("positive"), default=1e-6)
+    s.add_argument("--atol", type=_number("positive"), default=1e-8)
+    s.add_argument("--max-step", type=_number("nonnegative"), default=0.0,
+                   help="largest step, in the model's time units (0: no limit)")
     s.add_argument("--backend", choices=("auto", "lsoda", "cvode"), default="auto",
                    help="auto: CVODE+KLU in C where built, else LSODA (SciPy)")
     s.add_argument("--plot", default=None, metavar="PNG")
@@ -233,18 +301,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate-fibre", help="simulate one fibre (1D bidomain, operator splitting)")
     s.add_argument("--model", default="shorten_fast", help="bundled model name or a CellML file")
-    s.add_argument("--length", type=float, default=32.0, help="mm (default 32)")
-    s.add_argument("--dx", type=float, default=0.0625, help="grid spacing in mm (default 0.0625)")
-    s.add_argument("--duration", type=float, required=True, help="ms")
-    s.add_argument("--dt", type=float, default=0.01, help="splitting time step in ms (default 0.01)")
+    s.add_argument("--length", type=_number("positive"), default=32.0, help="mm (default 32)")
+    s.add_argument("--dx", type=_number("positive"), default=0.0625, help="grid spacing in mm (default 0.0625)")
+    s.add_argument("--duration", type=_number("positive"), required=True, help="ms")
+    s.add_argument("--dt", type=_number("positive"), default=0.01, help="splitting time step in ms (default 0.01)")
     s.add_argument("--stimulus", default="end", help="end | centre | a node index (default end)")
-    s.add_argument("--firing-times", default="0", help="stimulus times in ms, comma-separated (default 0)")
+    s.add_argument("--firing-times", type=_times, default=[0.0], help="stimulus times in ms, comma-separated (default 0)")
     s.add_argument("--split", choices=("godunov", "strang"), default="godunov")
     s.add_argument("--diffusion", choices=("implicit-euler", "crank-nicolson"), default="implicit-euler")
     s.add_argument("--coupling", choices=("lagged", "implicit"), default="lagged",
                    help="phi_e in the diffusion step: from the previous step (thesis) or solved with it")
     s.add_argument("--reaction", choices=("sdirk2", "backward_euler", "heun", "lsoda"), default="sdirk2")
-    s.add_argument("--dt-record", type=float, default=0.1, help="ms between recorded V, phi_e (default 0.1)")
+    s.add_argument("--dt-record", type=_number("positive"), default=0.1, help="ms between recorded V, phi_e (default 0.1)")
     s.add_argument("--save", default=None, metavar="NPZ")
     s.add_argument("--plot", default=None, metavar="PNG")
     _source(s)
@@ -259,14 +327,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("check", help="run the whole pipeline on every CellML file under the folders")
     s.add_argument("paths", nargs="+", metavar="DIR")
-    s.add_argument("--jobs", type=int, default=None, help="parallel processes (default: CPU count)")
-    s.add_argument("--timeout", type=float, default=300.0, help="seconds per model (default 300)")
-    s.add_argument("--duration", type=float, default=1.0,
+    s.add_argument("--jobs", type=_number("positive", integer=True), default=None, help="parallel processes (default: CPU count)")
+    s.add_argument("--timeout", type=_number("positive"), default=300.0, help="seconds per model (default 300)")
+    s.add_argument("--duration", type=_number("positive"), default=1.0,
                    help="length of the short simulation, in each model's time units (default 1)")
     s.add_argument("--report", default=None, metavar="JSONL", help="write one JSON object per model")
     s.add_argument("--quiet", action="store_true", help="no line per model")
     _source(s)
     s.set_defaults(func=_cmd_check)
+
+    s = sub.add_parser("cache", help="show or clean the kernel cache")
+    s.add_argument("action", choices=("info", "clean"))
+    s.add_argument("--all", action="store_true", help="with clean: remove every compiled model too")
+    s.set_defaults(func=_cmd_cache)
     return p
 
 

@@ -1,0 +1,147 @@
+"""Every command with each bad value of each option: exit status 2, one line on stderr naming the option,
+no traceback (hardening issue, items 5 and 7); saved results are never destroyed (item 4); a dead MURF
+worker does not hang the run; bad mechanics inputs are refused."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from myoforge.cli import main
+
+HERE = Path(__file__).parent
+SMALL = str(HERE / "models" / "hh_small.cellml")
+
+CELL = ["simulate-cell", "shorten_fast", "--duration", "5"]
+FIBRE = ["simulate-fibre", "--duration", "1", "--length", "2"]
+BAD = [
+    (CELL, "--atol", "inf"), (CELL, "--atol", "-1"), (CELL, "--atol", "x"), (CELL, "--rtol", "nan"),
+    (CELL, "--rtol", "0"), (CELL, "--dt-out", "-1"), (CELL, "--dt-out", "0"), (CELL, "--dt-out", "1e-12"),
+    (CELL, "--max-step", "-1"), (CELL, "--max-step", "nan"), (CELL, "--duration", "inf"),
+    (CELL, "--duration", "-5"), (CELL, "--duration", "1e999"), (CELL, "--protocol", "pulses:150,0.0000001,0.0000002"),
+    (CELL, "--protocol", "pulses:nan,1,2"), (CELL, "--protocol", "times:1,1,"), (CELL, "--protocol", "nonsense"),
+    (CELL, "--save", "."), (CELL, "--save", "out.txt"), (CELL, "--plot", "out.txt"),
+    (FIBRE, "--dx", "0"), (FIBRE, "--dx", "-0.1"), (FIBRE, "--length", "1e9"), (FIBRE, "--length", "nan"),
+    (FIBRE, "--duration", "inf"), (FIBRE, "--dt", "0"), (FIBRE, "--firing-times", "nan"),
+    (FIBRE, "--firing-times", "-1"), (FIBRE, "--firing-times", ","), (FIBRE, "--dt-record", "-1"),
+    (FIBRE, "--stimulus", "x"), (FIBRE, "--save", "out.csv"),
+    (["check", "."], "--duration", "-1"), (["check", "."], "--timeout", "0"), (["check", "."], "--jobs", "0"),
+    (["check", "."], "--jobs", "1.5"),
+]
+
+
+@pytest.mark.parametrize("cmd,option,value", BAD, ids=[f"{c[0]} {o} {v}" for c, o, v in BAD])
+def test_bad_option_values_give_one_line_naming_the_option(cmd, option, value, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    try:
+        rc = main([*cmd, option, value])
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err and lines[0].startswith("myoforge: error:")
+    words = {"--protocol": ("protocol", "pulse"), "--save": ("--save",), "--plot": ("--plot",)}.get(
+        option, (option, option.lstrip("-").replace("-", "_")))
+    assert any(w in lines[0] for w in words), lines[0]
+
+
+def test_save_names_the_file_it_wrote(capsys, tmp_path):
+    out = tmp_path / "run.npz"
+    assert main([*CELL, "--save", str(out)]) == 0
+    assert f"saved {out}" in capsys.readouterr().out
+    from myoforge.runtime import load_result
+
+    r = load_result(out)
+    assert r.model and len(r["wal_environment/vS"]) == len(r.t) and r.units("wal_environment/vS") == "millivolt"
+
+
+def test_an_interrupted_save_keeps_the_previous_file(tmp_path):
+    """Ctrl-C in the middle of writing: the old file is intact and no partial file is left."""
+    from myoforge.runtime.io import atomic_write
+
+    target = tmp_path / "good.csv"
+    target.write_text("the previous, good result\n")
+
+    def write(f):
+        f.write("half a line")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(target, write, text=True)
+    assert target.read_text() == "the previous, good result\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["good.csv"]
+
+
+def test_a_killed_save_keeps_the_previous_file(tmp_path):
+    """kill -9 while a slow writer is half way: the previous file survives whole."""
+    target = tmp_path / "good.npz"
+    np.savez(target, x=np.arange(3))
+    code = (f"import time\nfrom myoforge.runtime.io import atomic_write\n"
+            f"def w(f):\n    f.write(b'x' * 1000); f.flush(); print('writing', flush=True); time.sleep(60)\n"
+            f"atomic_write({str(target)!r}, w)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "writing"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    with np.load(target) as z:
+        assert list(z["x"]) == [0, 1, 2]
+
+
+def test_a_dead_murf_worker_is_reported_not_waited_for():
+    from murf_helpers import DyingMURF, QuickMURF
+
+    from myoforge.runtime.errors import IntegrationError
+    from myoforge.runtime.fibre import run_murfs
+
+    assert run_murfs([QuickMURF(value=1), QuickMURF(value=2)], processes=2, progress=False) == [1, 2]
+    t0 = time.perf_counter()
+    with pytest.raises(IntegrationError, match="worker process died") as info:
+        run_murfs([QuickMURF(value=1), DyingMURF(model="the dying one")], processes=2, progress=False)
+    assert time.perf_counter() - t0 < 60
+    assert "1" in str(info.value).split("while MURFs")[1]
+
+
+def test_bad_mechanics_inputs_are_refused():
+    from myoforge.runtime.mechanics import Mechanics, MuscleMaterial, box_mesh
+
+    mech = Mechanics(box_mesh(shape=(1, 1, 1)), MuscleMaterial(c1=0.02, c2=0.03, A2_max=1.0))
+    left = mech.nodes_where(lambda X: X[:, 0] < 1e-12)
+    with pytest.raises(ValueError, match="load_steps"):
+        mech.solve([(left, 0, 0.0)], load_steps=0)
+    with pytest.raises(ValueError, match="component must be 0, 1 or 2"):
+        mech.solve([(left, 5, 0.0)])
+    with pytest.raises(ValueError, match="finite"):
+        mech.solve([(left, 0, float("nan"))])
+    mech.set_activation(np.full_like(mech.A1, np.nan), mech.A2)
+    with pytest.raises(ValueError, match="non-finite"):
+        mech.solve([(left, 0, 0.0)])
+
+
+def test_a_failed_series_step_returns_the_steps_before_it(monkeypatch):
+    from myoforge.runtime.errors import IntegrationError
+    from myoforge.runtime.mechanics import Mechanics, MuscleMaterial, SeriesError, box_mesh
+
+    mech = Mechanics(box_mesh(shape=(1, 1, 1)), MuscleMaterial(c1=0.02, c2=0.03, A2_max=1.0))
+    left = mech.nodes_where(lambda X: X[:, 0] < 1e-12)
+    right = mech.nodes_where(lambda X: X[:, 0] > 1 - 1e-12)
+    fixed = [(left, c, 0.0) for c in range(3)] + [(right, c, 0.0) for c in range(3)]
+    acts = [(mech.A1 * 0, mech.A2 * 0 + s) for s in (0.1, 0.2, 0.3)]
+    real = Mechanics.solve
+    calls = []
+
+    def flaky(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise IntegrationError("Newton did not converge (injected)")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Mechanics, "solve", flaky)
+    with pytest.raises(SeriesError) as info:
+        mech.quasi_static_series(acts, fixed, right)
+    assert info.value.step == 2 and info.value.forces.shape == (2, 3) and info.value.solution is not None
