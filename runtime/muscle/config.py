@@ -100,6 +100,7 @@ class MuscleConfig:
             return ConfigError(f"{source}: {where}: {msg}")
 
         known = {"mesh", "compartments", "fibres", "motor_units"}
+        data = {k: v for k, v in data.items() if k not in ("activation", "protocol", "mechanics", "murf")}
         for k in data:
             if k not in known:
                 raise err(f"[{k}]", f"unknown table; expected one of {sorted(known)}")

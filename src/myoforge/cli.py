@@ -8,6 +8,8 @@
                             [--firing-times T1,T2,...] [--split godunov|strang] [--save out.npz] [--plot out.png]
     myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
     myoforge build-muscle CONFIG.toml --out DIR [--plot-units 1,5,10]
+    myoforge simulate-muscle CONFIG.toml --out DIR [--resume] [--processes N]
+    myoforge compare-force A.csv B.csv
     myoforge cache info | clean [--all]
 
 Every command that reads a CellML file takes ``--strict`` (no lenient
@@ -23,6 +25,8 @@ import argparse
 import math
 import sys
 from pathlib import Path
+
+import numpy as np
 
 
 class _Parser(argparse.ArgumentParser):
@@ -245,6 +249,44 @@ def _cmd_check(args):
     return 0
 
 
+def _cmd_simulate_muscle(args):
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    result, paths = simulate_muscle(args.config, args.out, resume=args.resume, progress=True,
+                                    processes=args.processes)
+    from myoforge.runtime.muscle.force import polyfit6
+
+    m = result.magnitude
+    _, _, r2 = polyfit6(result.t, m)
+    t = result.timings
+    print(f"{len(result.slow)} motor units, {result.t[-1]:g} ms: peak |F| = {m.max():.4g} N at t = "
+          f"{result.t[int(np.argmax(m))]:g} ms, final {m[-1]:.4g} N; 6th-order fit R^2 = {r2:.4f}")
+    print(f"time: MURFs {t['murfs_wall']:.1f} s wall ({t['murfs_cpu']:.1f} s CPU), mapping {t['mapping']:.2f} s, "
+          f"mechanics {t['mechanics']:.1f} s ({t['newton_iterations']} Newton iterations)")
+    if result.beyond_murf:
+        print(f"note: {result.beyond_murf} grid points lie farther from their junction than half the MURF's length; "
+              "they take the MURF's end value ([murf] length_mm)")
+    for k, v in paths.items():
+        print(f"{k}: {v}")
+    return 0
+
+
+def _cmd_compare_force(args):
+    from myoforge.runtime.muscle.force import polyfit6, read_force_csv, rms_difference
+
+    a, b = read_force_csv(args.a), read_force_csv(args.b)
+    if len(a["time_ms"]) != len(b["time_ms"]) or not np.allclose(a["time_ms"], b["time_ms"]):
+        raise ValueError(f"{args.a} and {args.b} are not on the same times; compare runs of the same protocol")
+    for name, d in ((args.a, a), (args.b, b)):
+        _, _, r2 = polyfit6(d["time_ms"], d["F_N"])
+        print(f"{name}: peak {d['F_N'].max():.4g} N, R^2 (6th-order fit, eq. 5.2) = {r2:.4f}")
+    _, fa, _ = polyfit6(a["time_ms"], a["F_N"])
+    _, fb, _ = polyfit6(b["time_ms"], b["F_N"])
+    print(f"RMS difference (eq. 5.5, each trace / its maximum): {rms_difference(a['F_N'], b['F_N']):.4f}; "
+          f"of the fitted curves: {rms_difference(fa, fb):.4f}")
+    return 0
+
+
 def _cmd_cache(args):
     from myoforge.codegen import build
 
@@ -335,6 +377,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no line per model")
     _source(s)
     s.set_defaults(func=_cmd_check)
+
+    s = sub.add_parser("simulate-muscle", help="whole muscle: recruitment or FES -> MURFs -> mechanics -> force")
+    s.add_argument("config", metavar="CONFIG.toml")
+    s.add_argument("--out", required=True, metavar="DIR", help="run folder: force.csv, force.png, run.json, ...")
+    s.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    s.add_argument("--processes", type=_number("positive", integer=True), default=None,
+                   help="worker processes for the MURFs (default: [murf] processes, else 1)")
+    s.set_defaults(func=_cmd_simulate_muscle)
+
+    s = sub.add_parser("compare-force", help="R^2 of each trace's 6th-order fit and their RMS difference")
+    s.add_argument("a", metavar="A.csv")
+    s.add_argument("b", metavar="B.csv")
+    s.set_defaults(func=_cmd_compare_force)
 
     s = sub.add_parser("cache", help="show or clean the kernel cache")
     s.add_argument("action", choices=("info", "clean"))

@@ -1,0 +1,275 @@
+"""``myoforge simulate-muscle CONFIG.toml --out DIR``: the muscle configuration grows a simulation.
+
+The muscle-structure TOML (:mod:`.config`) takes four more tables::
+
+    [activation]
+    mode = "physiological"     # or "fes" (inverse recruitment, eq. 4.23)
+    RR = 30.0                  # Fuglevand et al. 1993 defaults (see activation.py)
+    Ge = 1.0
+    MFR_first = 8.0            # Hz; MFR_last for a minimum rate varying linearly over the pool
+    PFR_first = 35.0
+    PFRD = 10.0
+    CV = 0.2
+    seed = 1                   # firing-time jitter
+
+    [protocol]
+    duration_ms = 500.0
+    t_phys_ms = 100.0          # MURF/mechanics interval (any whole number of ms: trains keep their history)
+    drive = "step_ramp"        # "ramp" (continuous), "constant", "table"
+    E_start = 0.0              # ramp and step_ramp: from E_start at 0 ms to E_end at duration_ms
+    E_end = 1.0
+    E = 0.8                    # constant
+    frequency_hz = 20.0        # FES with a ramp or a constant drive
+    table = [[0.0, 0.5, 20.0], [100.0, 0.6, 30.0]]   # rows of (time ms, E, frequency Hz)
+
+    [mechanics]
+    c1_MPa = 1.65e-3           # Mooney-Rivlin, Lee et al. via the review in docs/whole_muscle.md
+    c2_MPa = 3.35e-3
+    sigma_active_MPa = 0.3     # thesis 3.1.3
+    sigma_passive_MPa = 0.3
+    tol = 1e-8
+
+    [murf]
+    length_mm = 32.0           # thesis 4.1
+    dx_mm = 0.0625
+    dt_ms = 0.01
+    fast_model = "shorten_fast"   # a bundled model name
+    slow_model = "shorten_slow"
+    processes = 1              # worker processes for the MURFs
+
+Every value is checked (type, finite, range) and a bad one is refused with the file, the table and
+key and the reason.
+"""
+from __future__ import annotations
+
+import json
+import math
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .activation import ConstantDrive, FiringTrains, Ramp, Recruitment, StepRamp, TableDrive
+from .config import ConfigError, MuscleConfig, _toml, build_muscle
+
+SIMULATION_TABLES = ("activation", "protocol", "mechanics", "murf")
+
+_KEYS = {
+    "activation": {"mode": str, "RR": float, "Ge": float, "MFR_first": float, "MFR_last": float, "PFR_first": float,
+                   "PFRD": float, "CV": float, "seed": int},
+    "protocol": {"duration_ms": float, "t_phys_ms": float, "drive": str, "E_start": float, "E_end": float,
+                 "E": float, "frequency_hz": float, "table": list},
+    "mechanics": {"c1_MPa": float, "c2_MPa": float, "sigma_active_MPa": float, "sigma_passive_MPa": float,
+                  "tol": float},
+    "murf": {"length_mm": float, "dx_mm": float, "dt_ms": float, "fast_model": str, "slow_model": str,
+             "processes": int},
+}
+
+
+@dataclass
+class SimulationConfig:
+    activation: dict = field(default_factory=dict)
+    protocol: dict = field(default_factory=dict)
+    mechanics: dict = field(default_factory=dict)
+    murf: dict = field(default_factory=dict)
+    source: str = "<dict>"
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<dict>") -> "SimulationConfig":
+        def err(where, msg):
+            return ConfigError(f"{source}: {where}: {msg}")
+
+        cfg = cls(source=source)
+        for table, keys in _KEYS.items():
+            raw = data.get(table, {})
+            if not isinstance(raw, dict):
+                raise err(f"[{table}]", "must be a table")
+            out = {}
+            for k, v in raw.items():
+                if k not in keys:
+                    raise err(f"[{table}] {k}", f"unknown key; known: {', '.join(sorted(keys))}")
+                kind = keys[k]
+                if kind is float:
+                    if isinstance(v, bool) or not isinstance(v, (int, float)):
+                        raise err(f"[{table}] {k}", f"must be a number, got {v!r}")
+                    if not math.isfinite(v):
+                        raise err(f"[{table}] {k}", f"must be finite, got {v!r}")
+                    v = float(v)
+                elif kind is int:
+                    if isinstance(v, bool) or not isinstance(v, int):
+                        raise err(f"[{table}] {k}", f"must be an integer, got {v!r}")
+                elif not isinstance(v, kind):
+                    raise err(f"[{table}] {k}", f"must be a {kind.__name__}, got {v!r}")
+                out[k] = v
+            setattr(cfg, table, out)
+        a, p, m, f = cfg.activation, cfg.protocol, cfg.mechanics, cfg.murf
+        if a.get("mode", "physiological") not in ("physiological", "fes"):
+            raise err("[activation] mode", f"must be 'physiological' or 'fes', got {a['mode']!r}")
+        for key in ("RR", "Ge", "MFR_first", "MFR_last", "PFR_first"):
+            if key in a and not a[key] > 0:
+                raise err(f"[activation] {key}", f"must be > 0, got {a[key]!r}")
+        if "CV" in a and not 0 <= a["CV"] < 1:
+            raise err("[activation] CV", f"must lie in [0, 1), got {a['CV']!r}")
+        for key in ("duration_ms", "t_phys_ms"):
+            if key in p and not p[key] > 0:
+                raise err(f"[protocol] {key}", f"must be > 0, got {p[key]!r}")
+        duration, t_phys = p.get("duration_ms", 500.0), p.get("t_phys_ms", 100.0)
+        if abs(t_phys - round(t_phys)) > 1e-9 or abs(duration / t_phys - round(duration / t_phys)) > 1e-9:
+            raise err("[protocol] t_phys_ms", f"must be a whole number of ms that divides duration_ms ({duration:g}), "
+                      f"got {t_phys:g}")
+        if duration / 1.0 > 200000:
+            raise err("[protocol] duration_ms", f"{duration:g} ms is more than 200 s of mechanics solves")
+        drive = p.get("drive", "step_ramp")
+        if drive not in ("step_ramp", "ramp", "constant", "table"):
+            raise err("[protocol] drive", f"must be step_ramp, ramp, constant or table, got {drive!r}")
+        for key in ("E_start", "E_end", "E"):
+            if key in p and not 0 <= p[key] <= 1.5:
+                raise err(f"[protocol] {key}", f"a normalised drive must lie in [0, 1.5], got {p[key]!r}")
+        if drive == "constant" and "E" not in p:
+            raise err("[protocol] E", "drive = \"constant\" needs E")
+        if drive == "table":
+            rows = p.get("table")
+            if not rows or not all(isinstance(r, list) and len(r) in (2, 3) and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in r)
+                    for r in rows):
+                raise err("[protocol] table", "must be rows of [time ms, E] or [time ms, E, frequency Hz] numbers")
+            if len({len(r) for r in rows}) != 1:
+                raise err("[protocol] table", "every row needs the same number of columns")
+            times = [r[0] for r in rows]
+            if any(b <= a for a, b in zip(times, times[1:])):
+                raise err("[protocol] table", "row times must increase")
+            if any(len(r) == 3 and not r[2] > 0 for r in rows):
+                raise err("[protocol] table", "frequencies must be > 0")
+        if "frequency_hz" in p and not 0 < p["frequency_hz"] <= 1000:
+            raise err("[protocol] frequency_hz", f"must lie in (0, 1000], got {p['frequency_hz']!r}")
+        if a.get("mode") == "fes" and drive != "table" and "frequency_hz" not in p:
+            raise err("[protocol] frequency_hz", "FES (mode = \"fes\") needs a stimulation frequency "
+                      "(frequency_hz, or a table with a frequency column)")
+        if a.get("mode") == "fes" and drive == "table" and len(p["table"][0]) != 3:
+            raise err("[protocol] table", "FES needs a frequency column: rows of [time ms, E, frequency Hz]")
+        for key in ("c1_MPa", "c2_MPa", "sigma_active_MPa", "sigma_passive_MPa", "tol"):
+            if key in m and not m[key] > 0:
+                raise err(f"[mechanics] {key}", f"must be > 0, got {m[key]!r}")
+        for key in ("length_mm", "dx_mm", "dt_ms"):
+            if key in f and not f[key] > 0:
+                raise err(f"[murf] {key}", f"must be > 0, got {f[key]!r}")
+        if f.get("length_mm", 32.0) / f.get("dx_mm", 0.0625) > 100000:
+            raise err("[murf] dx_mm", "more than 100000 MURF nodes: increase dx_mm")
+        if "processes" in f and not f["processes"] >= 1:
+            raise err("[murf] processes", f"must be >= 1, got {f['processes']!r}")
+        from ..kernels import bundled_names
+
+        for key in ("fast_model", "slow_model"):
+            if key in f and f[key] not in bundled_names():
+                raise err(f"[murf] {key}", f"no bundled model {f[key]!r}; bundled: {', '.join(bundled_names())}")
+        return cfg
+
+    # -- the objects the run needs ------------------------------------------------------------------------
+    def duration(self) -> float:
+        return self.protocol.get("duration_ms", 500.0)
+
+    def t_phys(self) -> float:
+        return self.protocol.get("t_phys_ms", 100.0)
+
+    def drive(self):
+        p = self.protocol
+        kind = p.get("drive", "step_ramp")
+        hz = p.get("frequency_hz")
+        if kind == "constant":
+            return ConstantDrive(p["E"], hz)
+        if kind == "table":
+            rows = np.asarray(p["table"], dtype=float)
+            return TableDrive(rows[:, 0], rows[:, 1], rows[:, 2] if rows.shape[1] == 3 else None)
+        ramp = Ramp(p.get("E_start", 0.0), p.get("E_end", 1.0), 0.0, self.duration(), hz)
+        return ramp if kind == "ramp" else StepRamp(ramp, self.t_phys())
+
+    def trains(self, n_units: int) -> FiringTrains:
+        a = dict(self.activation)
+        mode = a.pop("mode", "physiological")
+        seed = a.pop("seed", 1)
+        if "MFR_first" in a and "MFR_last" not in a:
+            a["MFR_last"] = a["MFR_first"]
+        try:
+            rec = Recruitment(n_units, **a)
+        except ValueError as exc:
+            raise ConfigError(f"{self.source}: [activation]: {exc}") from None
+        return FiringTrains(rec, self.drive(), mode=mode, seed=seed)
+
+    def murf_settings(self):
+        from .simulation import MurfSettings
+
+        f = self.murf
+        return MurfSettings(length=f.get("length_mm", 32.0), dx=f.get("dx_mm", 0.0625), dt=f.get("dt_ms", 0.01),
+                            fast_model=f.get("fast_model", "shorten_fast"),
+                            slow_model=f.get("slow_model", "shorten_slow"))
+
+    def material(self):
+        from ..mechanics import MuscleMaterial
+        from .simulation import DEFAULT_C1, DEFAULT_C2
+
+        m = self.mechanics
+        return MuscleMaterial(c1=m.get("c1_MPa", DEFAULT_C1), c2=m.get("c2_MPa", DEFAULT_C2), A2_max=1.0,
+                              sigma_active=m.get("sigma_active_MPa", 0.3), sigma_passive=m.get("sigma_passive_MPa", 0.3),
+                              crossbridges_total=2.0)
+
+
+def load_configuration(path):
+    """(MuscleConfig, SimulationConfig, the text) from one TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        data = _toml().loads(text)
+    except Exception as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    structure = {k: v for k, v in data.items() if k not in SIMULATION_TABLES}
+    return (MuscleConfig.from_dict(structure, source=str(path), base=path.parent),
+            SimulationConfig.from_dict(data, source=str(path)), text)
+
+
+def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = False, processes: int | None = None):
+    """Run the configuration and write the run folder; returns (MuscleResult, {what: path})."""
+    from ..io import atomic_write
+    from .force import plot_force, write_force_csv
+    from .simulation import WholeMuscle
+
+    mcfg, scfg, text = load_configuration(config)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    structure = build_muscle(mcfg)
+    t_structure = time.perf_counter() - t0
+    wm = WholeMuscle(structure, scfg.trains(len(structure.units)), murf=scfg.murf_settings(),
+                     material=scfg.material(), t_phys=scfg.t_phys(), duration=scfg.duration(),
+                     processes=processes or scfg.murf.get("processes", 1), tol=scfg.mechanics.get("tol", 1e-8))
+    t1 = time.perf_counter()
+    result = wm.run(checkpoint=out, resume=resume, progress=progress, keep_fields=True)
+    wall = time.perf_counter() - t1
+    paths = {"force": write_force_csv(out / "force.csv", result.t, result.force, result.fibre_sum)}
+    r2 = plot_force(out / "force.png", result.t, result.magnitude, result.spikes, result.slow,
+                    title=f"{Path(config).name}: {len(result.slow)} motor units, {scfg.activation.get('mode', 'physiological')}")
+    paths["plot"] = out / "force.png"
+    atomic_write(out / "config.toml", lambda f: f.write(text), text=True)
+    paths["config"] = out / "config.toml"
+    mech_vtu = out / "muscle_final.vtu"
+    wm.mechanics.set_activation(wm.mechanics.A1, result.A2_gauss)
+    wm.mechanics.write_vtu(str(mech_vtu), result.u)
+    paths["mesh"] = mech_vtu
+    import myoforge
+
+    info = {"myoforge": getattr(myoforge, "__version__", "?"), "python": platform.python_version(),
+            "numpy": np.__version__, "seed": scfg.activation.get("seed", 1), "settings": result.settings,
+            "r2_poly6": r2, "peak_force_N": float(result.magnitude.max()),
+            "final_force_N": float(result.magnitude[-1]), "grid_points_beyond_murf": result.beyond_murf,
+            "grid_points": int(len(structure.fibres.x)), "fibres": int(len(structure.fibres)),
+            "timings_s": {"structure": t_structure, "run_wall": wall, **result.timings}, "resumed": resume,
+            "spikes_per_unit": [len(s) for s in result.spikes]}
+    atomic_write(out / "run.json", lambda f: f.write(json.dumps(info, indent=2, default=float) + "\n"), text=True)
+    paths["run"] = out / "run.json"
+    return result, paths

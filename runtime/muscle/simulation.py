@@ -1,0 +1,351 @@
+"""The whole muscle (thesis 5.1): motor units fire, their MURFs run, the mechanics follow every millisecond.
+
+For each interval of ``t_phys`` ms:
+
+1. the firing trains (:mod:`.activation`) give each unit's spikes in the interval;
+2. every unit's MURF (one 1D bidomain fibre, fast or slow model by the unit's
+   type, stimulated at its centre) is continued from its state at the
+   interval's start over the interval, A_1 and A_2 recorded every 1 ms; the
+   MURFs are independent, so they run in parallel processes;
+3. every millisecond: A_1, A_2 normalised by their 40 Hz maxima for the
+   unit's fibre type (thesis 3.1.1, :func:`activation_maxima`), mapped onto
+   the grid points of the unit's mechanical fibres and averaged onto the
+   mechanics' Gauss points (:mod:`.mapping`), then a quasi-static mechanics
+   solve from the previous solution with the proximal and distal faces fixed
+   (isometric); the muscle force is the vector sum of the reaction forces on
+   the distal face.
+
+The boundary speaks tissue quantities by role: the MURF hands over the
+crossbridge states the cell model's roles name (A_1, A_2), normalised to
+[0, 1]; the mechanics receives them as such (``A2_max = 1``, and the passive
+fibre term's normaliser ``crossbridges_total = 2``, the sum of the two
+normalised maxima, where the thesis' 140 uM is the raw total).
+
+After every interval the run's state (MURF states, mechanics solution, firing
+trains with their random streams, the force so far) is checkpointed
+atomically; :meth:`WholeMuscle.run` with ``resume=True`` continues an
+interrupted run and gives the same trace, bit for bit.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..fibre import UA_PER_CM2_PER_UA_PER_MM2, CellRoles, Fibre, FibreParameters  # noqa: F401
+from ..mechanics import Mechanics, MuscleMaterial
+from .activation import FiringTrains
+from .config import MuscleStructure
+from .mapping import ActivationMap
+
+MAXIMA_FILE = Path(__file__).resolve().parents[2] / "cellml_models" / "activation_maxima.json"
+
+
+# -- normalisation (thesis 3.1.1) ----------------------------------------------------------------------
+
+def compute_activation_maxima(model: str, frequency: float = 40.0, duration: float = 1000.0,
+                              amplitude: float = 150.0, width: float = 0.5) -> dict:
+    """The maxima of A_1 and A_2 of a single cell of ``model`` stimulated at ``frequency`` Hz (the
+    bundled Shorten stimulus: ``amplitude`` uA/cm^2 for ``width`` ms) over ``duration`` ms, CVODE/LSODA
+    at rtol 1e-8.  Returns {state name: maximum}."""
+    from ..cell import simulate
+    from ..kernels import Kernel
+    from ..protocols import OpenPulseTrain
+
+    k = Kernel(model)
+    roles = CellRoles.for_kernel(k)
+    r = simulate(k, duration, dt_out=0.05, rtol=1e-8, atol=1e-10,
+                 inputs={roles.stimulus: OpenPulseTrain(amplitude, width, 1000.0 / frequency, 0.0)})
+    return {name: float(np.max(r[name])) for name in roles.recorded}
+
+
+def activation_maxima(model: str) -> dict:
+    """The stored 40 Hz maxima of a bundled model (``cellml_models/activation_maxima.json``, made by
+    ``cellml_models/make_activation_maxima.py``), else computed now."""
+    if MAXIMA_FILE.exists():
+        stored = json.loads(MAXIMA_FILE.read_text())
+        if model in stored.get("models", {}):
+            return stored["models"][model]
+    return compute_activation_maxima(model)
+
+
+# -- MURFs, continued interval by interval -------------------------------------------------------------
+
+@dataclass
+class MurfSettings:
+    """The representative fibres: length and grid (thesis 4.1: 32 mm, 0.0625 mm, dt 0.01 ms), models, scheme."""
+
+    length: float = 32.0
+    dx: float = 0.0625
+    dt: float = 0.01
+    fast_model: str = "shorten_fast"
+    slow_model: str = "shorten_slow"
+    options: dict = field(default_factory=dict)  # more Fibre options (splitting, theta, coupling, reaction)
+
+    def model(self, slow: bool) -> str:
+        return self.slow_model if slow else self.fast_model
+
+    def node_positions(self) -> np.ndarray:
+        return np.linspace(0.0, self.length, FibreParameters(length=self.length, dx=self.dx).n_nodes())
+
+
+def _advance_murf(job):
+    """One MURF over one interval: (A_1 (ms, nodes), A_2, final state, CPU s).  Runs in a worker process."""
+    model, settings, y0, firing, duration = job
+    cpu0 = time.process_time()
+    fibre = Fibre(model, FibreParameters(length=settings.length, dx=settings.dx, stimulus_node="centre"),
+                  dt=settings.dt, **settings.options)
+    r = fibre.run(duration, firing_times=firing, dt_record=duration, dt_murf=1.0, y0=y0)
+    a1, a2 = (r.murf[n][1:] for n in fibre.roles.recorded[:2])
+    return a1, a2, r.y_final, time.process_time() - cpu0
+
+
+class MurfPool:
+    """One MURF per motor unit with its state between intervals, run over worker processes."""
+
+    def __init__(self, slow: np.ndarray, settings: MurfSettings, processes: int = 1):
+        self.slow = np.asarray(slow, dtype=bool)
+        self.settings = settings
+        self.processes = max(1, int(processes))
+        self.states = [None] * len(self.slow)
+        self.x = settings.node_positions()
+        self._pool = None
+        self.cpu_seconds = 0.0
+
+    def _executor(self):
+        if self._pool is None:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(self.processes, mp_context=mp.get_context("spawn"))
+        return self._pool
+
+    def advance(self, t0: float, t1: float, spikes: list, progress=None):
+        """Continue every MURF over [t0, t1); ``spikes[u]`` are unit u's firing times (ms, absolute).
+
+        Returns (A_1, A_2) arrays of shape (units, ms, nodes) at t0 + 1, ..., t1."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        from ..errors import IntegrationError
+
+        duration = t1 - t0
+        width = self.settings.options.get("stimulus_duration", FibreParameters().stimulus_duration)
+        jobs = []
+        for u in range(len(self.slow)):
+            # a pulse that began before t0 may still be on: pass it, relative to t0
+            rel = np.asarray(spikes[u], dtype=float) - t0
+            jobs.append((self.settings.model(self.slow[u]), self.settings, self.states[u],
+                         rel[rel > -width], duration))
+        if self.processes == 1 or len(jobs) == 1:
+            results = []
+            for i, j in enumerate(jobs):
+                results.append(_advance_murf(j))
+                if progress:
+                    progress(i + 1, len(jobs))
+        else:
+            futures = [self._executor().submit(_advance_murf, j) for j in jobs]
+            results = []
+            try:
+                for i, f in enumerate(futures):
+                    results.append(f.result())
+                    if progress:
+                        progress(i + 1, len(jobs))
+            except BrokenProcessPool:
+                self.close()
+                raise IntegrationError(f"a MURF worker process died (killed, or out of memory) in the interval "
+                                       f"[{t0:g}, {t1:g}) ms while MURF {len(results)} (motor unit "
+                                       f"{len(results) + 1}) or a later one ran") from None
+        A1 = np.stack([r[0] for r in results])
+        A2 = np.stack([r[1] for r in results])
+        self.states = [r[2] for r in results]
+        self.cpu_seconds += sum(r[3] for r in results)
+        return A1, A2
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+# -- the coupled run -----------------------------------------------------------------------------------
+
+@dataclass
+class MuscleResult:
+    """The force trace and what produced it.  Times in ms, forces in N (mm, N, MPa units)."""
+
+    t: np.ndarray                 # (nt,) ms
+    force: np.ndarray             # (nt, 3) N, on the distal face
+    fibre_sum: np.ndarray         # (nt,) N: sum of fibre forces (lambda = 1) projected on the line of action
+    spikes: list                  # per unit: firing times, ms
+    slow: np.ndarray
+    timings: dict
+    settings: dict
+    beyond_murf: int              # grid points farther from their junction than the MURF's half length
+    u: np.ndarray | None = None
+    A2_gauss: np.ndarray | None = None
+
+    @property
+    def magnitude(self) -> np.ndarray:
+        return np.linalg.norm(self.force, axis=1)
+
+
+class WholeMuscle:
+    """A muscle structure (mesh, fibres, motor units) driven by firing trains through MURFs to a force."""
+
+    def __init__(self, structure: MuscleStructure, trains: FiringTrains, *, murf: MurfSettings | None = None,
+                 material: MuscleMaterial | None = None, t_phys: float = 100.0, duration: float = 500.0,
+                 dt_mech: float = 1.0, processes: int = 1, tol: float = 1e-8, maxima: dict | None = None):
+        from ..cell import _check_number
+
+        _check_number("t_phys", t_phys, positive=True)
+        _check_number("duration", duration, positive=True)
+        if dt_mech != 1.0:
+            raise ValueError("the mechanics step is the MURF record interval, 1 ms (dt_mech = 1)")
+        if abs(t_phys - round(t_phys)) > 1e-9 or abs(duration / t_phys - round(duration / t_phys)) > 1e-9:
+            raise ValueError(f"t_phys ({t_phys} ms) must be a whole number of ms dividing the duration ({duration} ms)")
+        units = structure.units
+        if trains.recruitment.n != len(units):
+            raise ValueError(f"the firing trains have {trains.recruitment.n} units, the muscle {len(units)}")
+        self.structure, self.trains = structure, trains
+        self.murf = murf or MurfSettings()
+        self.t_phys, self.duration = float(t_phys), float(duration)
+        self.material = material or MuscleMaterial(c1=DEFAULT_C1, c2=DEFAULT_C2, A2_max=1.0, crossbridges_total=2.0)
+        mm = structure.muscle
+        self.mechanics = Mechanics(mm.mesh, self.material, fibre=mm.fibre_directions())
+        nodes = {"proximal": np.asarray(mm.proximal_nodes), "distal": np.asarray(mm.distal_nodes)}
+        if not (len(nodes["proximal"]) and len(nodes["distal"])):
+            raise ValueError("the muscle mesh needs proximal and distal faces to fix (isometric)")
+        self.fixed = [(nodes[f], c, 0.0) for f in ("proximal", "distal") for c in range(3)]
+        self.distal = nodes["distal"]
+        self.pool = MurfPool(units.slow, self.murf, processes)
+        self.map = ActivationMap.build(structure.fibres, units.fibre_unit, len(units), self.pool.x,
+                                       len(mm.mesh.elements))
+        self.maxima = {}  # fibre type (slow?) -> (A_1 max, A_2 max), in the order the fibre records them
+        for slow in (False, True):
+            m = activation_maxima(self.murf.model(slow)) if maxima is None else maxima[self.murf.model(slow)]
+            self.maxima[slow] = tuple(m.values())[:2]
+        self.tol = tol
+        self._fibre_sum_weights()
+
+    def _fibre_sum_weights(self):
+        """Per grid point: D^2 x |fibre direction . line of action| / points of its fibre (for the fibre sum)."""
+        fb, mm = self.structure.fibres, self.structure.muscle
+        try:
+            line = mm.line_of_action()
+        except ValueError:
+            line = np.array([0.0, 0.0, 1.0])
+        first, last = fb.x[fb.offsets[:-1]], fb.x[np.maximum(fb.offsets[1:] - 1, fb.offsets[:-1])]
+        d = fb.end - first
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+        per_fibre = fb.diameter ** 2 * np.abs(d @ line) / np.maximum(fb.counts(), 1)
+        self._point_proj = np.repeat(per_fibre, fb.counts())
+        del last
+
+    def _normalised(self, A1, A2):
+        """(units, ms, nodes) raw -> normalised by the unit's fibre type's 40 Hz maxima."""
+        m = np.array([self.maxima[bool(s)] for s in self.pool.slow])
+        return A1 / m[:, 0, None, None], A2 / m[:, 1, None, None]
+
+    def _checkpoint_path(self, folder):
+        return Path(folder) / "checkpoint.npz"
+
+    def _save_checkpoint(self, folder, k, u, p, rows):
+        from ..io import atomic_write
+
+        states = np.stack(self.pool.states)
+        meta = json.dumps({"interval": k, "trains": self.trains.state(), "rows": rows,
+                           "settings": self.settings()})
+        atomic_write(self._checkpoint_path(folder),
+                     lambda f: np.savez(f, u=u, p=p, murf_states=states, meta=np.array(meta)))
+
+    def _load_checkpoint(self, folder):
+        path = self._checkpoint_path(folder)
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            if meta["settings"] != json.loads(json.dumps(self.settings())):
+                raise ValueError(f"{path}: the checkpoint was made with other settings; remove it or run without "
+                                 "--resume")
+            u, p, states = z["u"].copy(), z["p"].copy(), z["murf_states"].copy()
+        self.pool.states = [states[i] for i in range(len(states))]
+        self.trains.restore(meta["trains"])
+        return meta["interval"], u, p, meta["rows"]
+
+    def settings(self) -> dict:
+        mat = self.material
+        return {"t_phys": self.t_phys, "duration": self.duration, "murf": {
+            "length": self.murf.length, "dx": self.murf.dx, "dt": self.murf.dt, "fast_model": self.murf.fast_model,
+            "slow_model": self.murf.slow_model, "options": self.murf.options},
+            "material": {"c1": mat.c1, "c2": mat.c2, "sigma_active": mat.sigma_active,
+                         "sigma_passive": mat.sigma_passive, "lambda_ofl": mat.lambda_ofl},
+            "mode": self.trains.mode, "seed": self.trains.seed, "drive": self.trains.drive.describe(),
+            "units": len(self.pool.slow), "tol": self.tol}
+
+    def run(self, checkpoint: str | os.PathLike | None = None, resume: bool = False, progress: bool = False,
+            keep_fields: bool = False) -> MuscleResult:
+        n_int = int(round(self.duration / self.t_phys))
+        show = progress and sys.stderr.isatty()
+        mech = self.mechanics
+        u = np.zeros((mech.mesh.n_nodes, 3))
+        p = np.zeros(mech.mesh.n_pressure)
+        rows, k0 = [], 0
+        if resume:
+            if checkpoint is None or not self._checkpoint_path(checkpoint).exists():
+                raise ValueError(f"--resume: no checkpoint in {checkpoint}")
+            k0, u, p, rows = self._load_checkpoint(checkpoint)
+        timing = {"murfs_wall": 0.0, "mapping": 0.0, "mechanics": 0.0, "newton_iterations": 0}
+        fields_out = None
+        try:
+            for k in range(k0, n_int):
+                t0, t1 = k * self.t_phys, (k + 1) * self.t_phys
+                spikes = self.trains.advance(t0, t1)
+                c = time.perf_counter()
+                report = (lambda i, n: print(f"\rinterval {k + 1}/{n_int}: MURFs {i}/{n}", end="",
+                                             file=sys.stderr, flush=True)) if show else None
+                A1, A2 = self.pool.advance(t0, t1, [np.asarray(s) for s in self.trains.spikes], report)
+                timing["murfs_wall"] += time.perf_counter() - c
+                A1, A2 = self._normalised(A1, A2)
+                for j in range(A1.shape[1]):
+                    c = time.perf_counter()
+                    g1 = self.map.gauss_points(A1[:, j])
+                    g2 = self.map.gauss_points(A2[:, j])
+                    pts2 = self.map.grid_points(A2[:, j])
+                    timing["mapping"] += time.perf_counter() - c
+                    c = time.perf_counter()
+                    mech.set_activation(g1, g2)
+                    sol = mech.solve(self.fixed, u0=u, p0=p, load_steps=1, tol=self.tol, activation_ramp=False)
+                    u, p = sol.u, sol.p
+                    F = mech.reaction_force(u, p, self.distal)
+                    timing["mechanics"] += time.perf_counter() - c
+                    timing["newton_iterations"] += sol.stats["newton_iterations"]
+                    fa = self.material.sigma_active * 0.4897959183673469 * float(pts2 @ self._point_proj)
+                    rows.append([t0 + j + 1.0, *map(float, F), fa])
+                    if show:
+                        print(f"\rinterval {k + 1}/{n_int}: mechanics {j + 1}/{A1.shape[1]} ms, |F| = "
+                              f"{np.linalg.norm(F):.4g} N   ", end="", file=sys.stderr, flush=True)
+                if keep_fields:
+                    fields_out = (u.copy(), g2.copy())
+                if checkpoint is not None:
+                    self._save_checkpoint(checkpoint, k + 1, u, p, rows)
+        finally:
+            self.pool.close()
+            if show:
+                print(file=sys.stderr)
+        timing["murfs_cpu"] = self.pool.cpu_seconds
+        arr = np.array(rows, dtype=float).reshape(-1, 5)
+        return MuscleResult(t=arr[:, 0], force=arr[:, 1:4], fibre_sum=arr[:, 4],
+                            spikes=[list(s) for s in self.trains.spikes], slow=self.pool.slow.copy(),
+                            timings=timing, settings=self.settings(), beyond_murf=self.map.murf.beyond,
+                            u=fields_out[0] if fields_out else None, A2_gauss=fields_out[1] if fields_out else None)
+
+
+# Mooney-Rivlin constants (MPa) of passive skeletal muscle: see docs/whole_muscle.md for the source
+DEFAULT_C1 = 1.65e-3
+DEFAULT_C2 = 3.35e-3
+F_ACTIVE_AT_1 = -25.0 / (4 * 1.4 ** 2) + 25.0 / (2 * 1.4) - 5.25  # f_active(1) with lambda_ofl = 1.4
+assert math.isclose(F_ACTIVE_AT_1, 0.4897959183673469)

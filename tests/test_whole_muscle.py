@@ -1,0 +1,349 @@
+"""The whole muscle: recruitment against the equations, the mapping of MURFs onto the mesh, a force against
+a closed-form fibre sum, interval independence, resume after a kill, and the run folder."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+from myoforge.runtime.fem import VTK_HEX27, box_mesh
+from myoforge.runtime.mechanics import f_active
+from myoforge.runtime.muscle import MuscleConfig, build_muscle
+from myoforge.runtime.muscle.activation import (ConstantDrive, FiringTrains, Ramp, Recruitment, StepRamp,
+                                                TableDrive)
+from myoforge.runtime.muscle.force import polyfit6, read_force_csv, rms_difference, write_force_csv
+from myoforge.runtime.muscle.mapping import ActivationMap, MurfMap, gauss_average_matrix, junction_distance
+from myoforge.runtime.muscle.simulation import (MurfSettings, WholeMuscle, activation_maxima,
+                                                compute_activation_maxima)
+
+HERE = Path(__file__).parent
+
+
+# -- recruitment (thesis 4.17-4.23) -------------------------------------------------------------------
+
+def test_thresholds_emax_and_peak_rates_follow_the_equations():
+    r = Recruitment(10)
+    raw = np.exp(np.log(30.0) / 10 * np.arange(1, 11))
+    assert np.allclose(r.rte_raw, raw) and math.isclose(r.rte_raw[-1], 30.0)
+    assert np.allclose(r.pfr, 35.0 - 10.0 * raw / 30.0)
+    # E_max = (PFR_n - MFR)/Ge + RR = (25 - 8)/1 + 30
+    assert math.isclose(r.E_max, 47.0)
+    assert np.allclose(r.thresholds, raw / 47.0)
+
+
+def test_rates_start_at_the_minimum_rise_with_the_gain_and_cap_at_the_peak():
+    r = Recruitment(10, MFR_first=6.0, MFR_last=10.0)
+    rte = r.thresholds
+    mfr = np.linspace(6.0, 10.0, 10)
+    at = np.array([r.rates(e)[i] for i, e in enumerate(rte)])
+    assert np.allclose(at, mfr)                                   # at threshold: the minimum rate
+    below = np.array([r.rates(e - 1e-9)[i] for i, e in enumerate(rte)])
+    assert np.all(below == 0.0)
+    E = rte[3] + 0.1
+    assert math.isclose(r.rates(E)[3], min(1.0 * 0.1 * r.E_max + mfr[3], r.pfr[3]))
+    assert np.allclose(r.rates(1.0), r.pfr) and np.allclose(r.rates(1.3), r.pfr)   # E >= 1: all at the peak
+    assert np.all(np.diff([r.rates(e)[5] for e in np.linspace(0, 1, 50)]) >= 0)
+
+
+def test_fes_recruits_the_largest_units_first_and_fires_them_together():
+    rec = Recruitment(5)
+    tr = FiringTrains(rec, ConstantDrive(1.0 - rec.thresholds[2] + 1e-9, hz=20.0), mode="fes")
+    spikes = tr.advance(0.0, 200.0)
+    assert [len(s) for s in spikes] == [0, 0, 4, 4, 4]           # units 3-5 (thresholds 1 - RTE) only
+    assert np.allclose(spikes[2], [0.0, 50.0, 100.0, 150.0]) and np.array_equal(spikes[2], spikes[4])
+
+
+def test_jitter_statistics_match_the_rate_and_cv():
+    rec = Recruitment(3, CV=0.2)
+    tr = FiringTrains(rec, ConstantDrive(0.5), seed=7)
+    s = np.concatenate(tr.advance(0.0, 60000.0)[:1])
+    isi = np.diff(s)
+    expected = 1000.0 / rec.rates(0.5)[0]
+    assert abs(isi.mean() / expected - 1.0) < 0.02
+    assert abs(isi.std() / isi.mean() - 0.2) < 0.02
+    first = s[0] - math.ceil(0.0)  # recruited at t = 0
+    assert 0.0 < first < 2.0 * expected
+
+
+def test_trains_keep_their_history_across_intervals():
+    """The same spikes whatever the interval length (1, 10 or 100 ms), so a slow unit's 10 Hz train
+    survives T_phys = 10 ms (the thesis restarted each interval and needed T_phys >= 100 ms)."""
+    rec = Recruitment(6)
+    drive = Ramp(0.1, 0.9, 0.0, 400.0)
+    out = []
+    for t_phys in (1.0, 10.0, 100.0):
+        tr = FiringTrains(rec, drive, seed=11)
+        for k in range(int(400 / t_phys)):
+            tr.advance(k * t_phys, (k + 1) * t_phys)
+        out.append(tr.spikes)
+    assert out[0] == out[1] == out[2]
+    one = Recruitment(1, MFR_first=10.0, CV=0.0)
+    slow = FiringTrains(one, ConstantDrive(one.thresholds[0]), seed=1)  # at threshold: 10 Hz
+    for k in range(40):
+        slow.advance(k * 10.0, (k + 1) * 10.0)
+    assert np.allclose(np.diff(slow.spikes[0]), 100.0) and math.isclose(slow.spikes[0][0], 50.0)
+
+
+def test_checkpointed_trains_continue_identically():
+    rec = Recruitment(4)
+    a = FiringTrains(rec, Ramp(0.2, 1.0, 0.0, 300.0), seed=5)
+    a.advance(0.0, 150.0)
+    state = json.loads(json.dumps(a.state()))
+    b = FiringTrains(rec, Ramp(0.2, 1.0, 0.0, 300.0), seed=5)
+    b.restore(state)
+    assert [list(x) for x in a.advance(150.0, 300.0)] == [list(x) for x in b.advance(150.0, 300.0)]
+
+
+def test_drives():
+    ramp = Ramp(0.0, 1.0, 0.0, 500.0)
+    step = StepRamp(ramp, 100.0)
+    assert step.E(0.0) == step.E(99.9) == pytest.approx(0.1) and step.E(450.0) == pytest.approx(0.9)
+    table = TableDrive([0.0, 100.0], [0.3, 0.6], [20.0, 40.0])
+    assert table.E(50.0) == 0.3 and table.E(100.0) == 0.6 and table.frequency(150.0) == 40.0
+
+
+# -- mapping (thesis 5.1 steps 2-3) -------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_muscle():
+    return build_muscle(MuscleConfig.from_dict({"motor_units": {"count": 4}, "fibres": {"diameter_um": 4000}}))
+
+
+def test_grid_points_take_the_murf_value_at_their_distance_from_the_junction(small_muscle):
+    fb = small_muscle.fibres
+    x = np.linspace(0.0, 80.0, 641)                      # longer than every fibre: nothing beyond
+    values = np.abs(x - 40.0)                            # value = distance from the stimulated centre
+    m = MurfMap.build(fb, small_muscle.units.fibre_unit, 4, x)
+    got = m.matrix @ np.tile(values, 4)
+    assert m.beyond == 0 and np.allclose(got, junction_distance(fb), atol=1e-12)
+    short = MurfMap.build(fb, small_muscle.units.fibre_unit, 4, np.linspace(0.0, 20.0, 161))
+    clipped = short.matrix @ np.tile(np.abs(np.linspace(0.0, 20.0, 161) - 10.0), 4)
+    assert short.beyond == int(np.sum(junction_distance(fb) > 10.0 + 1e-9)) > 0
+    assert np.allclose(clipped, np.minimum(junction_distance(fb), 10.0), atol=1e-12)
+
+
+def test_uniform_field_maps_exactly_and_one_unit_stays_in_its_elements(small_muscle):
+    s = small_muscle
+    ne = len(s.muscle.mesh.elements)
+    amap = ActivationMap.build(s.fibres, s.units.fibre_unit, 4, np.linspace(0, 32, 257), ne)
+    g = amap.gauss_points(np.full((4, 257), 0.37))
+    has = np.bincount(s.fibres.element, minlength=ne) > 0
+    assert has.all() and np.allclose(g, 0.37, rtol=0, atol=1e-14)
+    one = np.zeros((4, 257))
+    one[2] = 1.0
+    g = amap.gauss_points(one)
+    pts_unit = s.units.fibre_unit[np.repeat(np.arange(len(s.fibres)), s.fibres.counts())] == 2
+    own = np.unique(s.fibres.element[pts_unit])
+    assert np.all(g[np.setdiff1d(np.arange(ne), own)] == 0.0) and np.all(g[own].max(axis=1) > 0)
+
+
+def test_averaging_does_not_depend_on_fibre_order(small_muscle):
+    from dataclasses import replace
+
+    fb = small_muscle.fibres
+    rng = np.random.default_rng(3)
+    order = rng.permutation(len(fb))
+    idx = np.concatenate([np.arange(fb.offsets[f], fb.offsets[f + 1]) for f in order])
+    counts = fb.counts()[order]
+    perm = replace(fb, x=fb.x[idx], xi=fb.xi[idx], element=fb.element[idx],
+                   offsets=np.concatenate([[0], np.cumsum(counts)]), length=fb.length[order],
+                   centre=fb.centre[order], end=fb.end[order], compartment=fb.compartment[order],
+                   seed_element=fb.seed_element[order])
+    values = rng.random(len(fb.x))
+    ne = len(small_muscle.muscle.mesh.elements)
+    a = gauss_average_matrix(fb, ne) @ values
+    b = gauss_average_matrix(perm, ne) @ values[idx]
+    assert np.allclose(a, b, rtol=1e-13, atol=1e-15)
+
+
+# -- the force against a closed form ------------------------------------------------------------------
+
+def _box_structure(tmp_path):
+    """One 18 x 18 x 10 mm element, fibres along x (D = 1 mm: 18 x 18 of them), two units split at y = 9."""
+    m = box_mesh((10.0, 18.0, 18.0), (1, 1, 1))
+    path = tmp_path / "box.vtu"
+    meshio.Mesh(m.nodes, [("hexahedron27", m.elements[:, VTK_HEX27])],
+                cell_data={"compartment": [np.array([0])], "fibre_xi": [np.array([1])],
+                           "seed_face": [np.array([0])]}).write(path)
+    s = build_muscle(MuscleConfig.from_dict({"mesh": {"file": str(path), "proximal": "xmax", "distal": "xmin"},
+                                             "fibres": {"diameter_um": 1000.0, "gp_spacing_mm": 2.0},
+                                             "motor_units": {"count": 2}}))
+    assert len(s.fibres) == 324
+    y = s.fibres.centre[:, 1]
+    s.units.fibre_unit = np.where(y < 9.0, 0, 1)
+    s.units.slow = np.array([False, True])
+    return s
+
+
+class _ConstantPool:
+    """Stands in for the MURFs: each unit's A_1, A_2 constant along the fibre and in time."""
+
+    def __init__(self, values, n_nodes):
+        self.values, self.n_nodes, self.cpu_seconds = values, n_nodes, 0.0
+        self.slow = np.array([False, True])
+        self.x = np.linspace(0.0, 32.0, n_nodes)
+        self.states = [np.zeros(1), np.zeros(1)]
+
+    def advance(self, t0, t1, spikes, progress=None):
+        n = int(round(t1 - t0))
+        A = np.repeat(np.asarray(self.values, float)[:, None, None], n, axis=1) * np.ones((1, 1, self.n_nodes))
+        return A, A
+
+    def close(self):
+        pass
+
+
+def test_force_equals_the_closed_form_fibre_sum(tmp_path):
+    """With A constant along each fibre, the fixed-fixed block does not deform (u = 0 solves the discrete
+    problem), every fibre is at lambda = 1 and the distal force is sum_f D^2 sigma_f(A_f), with
+    sigma_f = A_2/A2max sigma_active f_active(1) (the passive term is 0 at lambda = 1)."""
+    s = _box_structure(tmp_path)
+    maxima = {"shorten_fast": {"A_1": 2.0, "A_2": 1.5}, "shorten_slow": {"A_1": 8.0, "A_2": 6.0}}
+    trains = FiringTrains(Recruitment(2), ConstantDrive(0.0))
+    wm = WholeMuscle(s, trains, t_phys=2.0, duration=2.0, maxima=maxima, tol=1e-12)
+    raw = np.array([0.9, 3.0])  # unit 0 fast, unit 1 slow (raw uM): normalised 0.6 and 0.5
+    wm.pool = _ConstantPool(raw, len(wm.pool.x))
+    r = wm.run(keep_fields=True)
+    a2n = raw / np.array([1.5, 6.0])
+    per_fibre = np.where(s.units.fibre_unit == 0, a2n[0], a2n[1])
+    expected = 1.0 ** 2 * 0.3 * float(f_active(1.0)[0]) * per_fibre.sum()
+    assert np.max(np.abs(r.u)) < 1e-9
+    assert r.force[-1, 0] == pytest.approx(-expected, rel=1e-9) or r.force[-1, 0] == pytest.approx(expected, rel=1e-9)
+    assert abs(r.force[-1, 1]) < 1e-9 * expected and abs(r.force[-1, 2]) < 1e-9 * expected
+    assert r.fibre_sum[-1] == pytest.approx(expected, rel=1e-9)
+
+
+# -- the coupled run ----------------------------------------------------------------------------------
+
+TINY = """[fibres]
+diameter_um = 4000.0
+[motor_units]
+count = 3
+[activation]
+seed = 3
+[protocol]
+duration_ms = {duration}
+t_phys_ms = {t_phys}
+drive = "ramp"
+E_start = 0.6
+E_end = 1.0
+[murf]
+length_mm = 4.0
+dx_mm = 0.125
+"""
+
+
+def _tiny(tmp_path, name, duration=30.0, t_phys=10.0):
+    p = tmp_path / f"{name}.toml"
+    p.write_text(TINY.format(duration=duration, t_phys=t_phys))
+    return p
+
+
+def test_the_force_does_not_depend_on_the_interval_length(tmp_path):
+    """Trains keep their history and MURFs continue from their state: T_phys = 10 and 15 ms give the
+    same spikes and the same force (to the MURFs' Newton tolerance, restarted at other times)."""
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    a, _ = simulate_muscle(_tiny(tmp_path, "a", t_phys=10.0), tmp_path / "a")
+    b, _ = simulate_muscle(_tiny(tmp_path, "b", t_phys=15.0), tmp_path / "b")
+    assert a.spikes == b.spikes and sum(len(s) for s in a.spikes) >= 2
+    assert np.allclose(a.force, b.force, rtol=1e-5, atol=1e-6 * np.abs(a.force).max())
+    assert a.magnitude[-1] > a.magnitude[0] * 1.02  # the spikes raise the force
+
+
+def test_resume_after_a_kill_gives_the_same_trace_bit_for_bit(tmp_path):
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    cfg = _tiny(tmp_path, "r", duration=40.0, t_phys=10.0)
+    simulate_muscle(cfg, tmp_path / "whole")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "myoforge", "simulate-muscle", str(cfg), "--out",
+                             str(tmp_path / "killed")], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ck = tmp_path / "killed" / "checkpoint.npz"
+    t0 = time.time()
+    while not ck.exists() and proc.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(60)
+    assert ck.exists(), proc.stderr.read().decode()
+    with np.load(ck) as z:
+        done = json.loads(str(z["meta"]))["interval"]
+    assert done < 4, "the run finished before it was killed: nothing was resumed"
+    simulate_muscle(cfg, tmp_path / "killed", resume=True)
+    assert (tmp_path / "killed" / "force.csv").read_text() == (tmp_path / "whole" / "force.csv").read_text()
+
+
+def test_cli_run_folder_and_compare(tmp_path, capsys):
+    from myoforge.cli import main
+
+    cfg = _tiny(tmp_path, "c", duration=20.0, t_phys=10.0)
+    assert main(["simulate-muscle", str(cfg), "--out", str(tmp_path / "run")]) == 0
+    out = capsys.readouterr().out
+    assert "peak |F|" in out and "R^2" in out
+    for f in ("force.csv", "force.png", "run.json", "config.toml", "muscle_final.vtu"):
+        assert (tmp_path / "run" / f).exists(), f
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["settings"]["units"] == 3 and "murfs_wall" in info["timings_s"]
+    assert main(["compare-force", str(tmp_path / "run" / "force.csv"), str(tmp_path / "run" / "force.csv")]) == 0
+    assert "RMS difference (eq. 5.5, each trace / its maximum): 0.0000" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[protocol]\nt_phys_ms = 7\nduration_ms = 20\n", r"\[protocol\] t_phys_ms: must be a whole number"),
+    ("[protocol]\ndrive = \"sine\"\n", r"\[protocol\] drive: must be"),
+    ("[protocol]\nE_end = nan\n", r"\[protocol\] E_end: must be finite"),
+    ("[protocol]\ndrive = \"table\"\ntable = [[0, 0.5], [0, 0.6]]\n", r"row times must increase"),
+    ("[activation]\nmode = \"fes\"\n", r"\[protocol\] frequency_hz: FES"),
+    ("[activation]\nCV = 2\n", r"\[activation\] CV: must lie in"),
+    ("[activation]\nseed = 1.5\n", r"\[activation\] seed: must be an integer"),
+    ("[mechanics]\nc1_MPa = -1\n", r"\[mechanics\] c1_MPa: must be > 0"),
+    ("[murf]\nfast_model = \"nope\"\n", r"\[murf\] fast_model: no bundled model"),
+    ("[murf]\nlengthmm = 3\n", r"\[murf\] lengthmm: unknown key"),
+])
+def test_simulation_configuration_errors(tmp_path, text, message):
+    from myoforge.runtime.muscle import ConfigError
+    from myoforge.runtime.muscle.run import load_configuration
+
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_configuration(p)
+
+
+# -- analysis (5.2, 5.4) ------------------------------------------------------------------------------
+
+def test_sixth_order_fit_and_rms_against_closed_forms(tmp_path):
+    t = np.linspace(0.0, 500.0, 501)
+    s = t / 500.0
+    y = 1 + 2 * s - 3 * s ** 2 + s ** 6
+    coef, fit, r2 = polyfit6(t, y)
+    assert np.allclose(coef, [1, 2, -3, 0, 0, 0, 1], atol=1e-8) and r2 == pytest.approx(1.0, abs=1e-12)
+    noisy = y + np.where(np.arange(501) % 2, 0.1, -0.1)
+    _, fit, r2 = polyfit6(t, noisy)
+    resid = np.sum((noisy - fit) ** 2)
+    assert r2 == pytest.approx(1 - resid / (np.sum(noisy ** 2) - np.sum(noisy) ** 2 / 501))
+    assert rms_difference(2 * y, y) == 0.0
+    assert rms_difference([1.0, 0.0], [0.0, 1.0], normalise=False) == pytest.approx(1.0)
+    write_force_csv(tmp_path / "f.csv", t, np.column_stack([y, 0 * y, 0 * y]))
+    back = read_force_csv(tmp_path / "f.csv")
+    assert np.array_equal(back["F_N"], np.abs(y))
+
+
+def test_stored_activation_maxima_are_what_the_simulation_gives():
+    for model in ("shorten_fast", "shorten_slow"):
+        stored = activation_maxima(model)
+        fresh = compute_activation_maxima(model)
+        for k in stored:
+            assert fresh[k] == pytest.approx(stored[k], rel=1e-6)
+    fast, slow = activation_maxima("shorten_fast"), activation_maxima("shorten_slow")
+    # thesis Figs. 3.1-3.3: fast A up to ~2 uM, slow up to ~9 uM
+    assert 1.0 < fast["razumova/A_2"] < 3.0 and 5.0 < slow["razumova/A_2"] < 12.0
