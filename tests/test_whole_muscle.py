@@ -289,8 +289,15 @@ def test_cli_run_folder_and_compare(tmp_path, capsys):
     assert main(["simulate-muscle", str(cfg), "--out", str(tmp_path / "run")]) == 0
     out = capsys.readouterr().out
     assert "peak |F|" in out and "R^2" in out
-    for f in ("force.csv", "force.png", "run.json", "config.toml", "muscle_final.vtu"):
+    for f in ("force.csv", "force.png", "run.json", "config.toml", "muscle_final.vtu", "series/muscle.pvd"):
         assert (tmp_path / "run" / f).exists(), f
+    pvd = (tmp_path / "run" / "series" / "muscle.pvd").read_text()
+    assert pvd.count("<DataSet") == 6 and 'timestep="20"' in pvd  # every 10 ms: mesh, points, force at 10, 20
+    m = meshio.read(tmp_path / "run" / "series" / "muscle_000020.vtu")
+    assert "A2_normalised" in m.cell_data and "displacement" in m.point_data
+    f = meshio.read(tmp_path / "run" / "series" / "force_000020.vtu").point_data["force_N"][0]
+    csv = read_force_csv(tmp_path / "run" / "force.csv")
+    assert np.allclose(f, [csv["Fx_N"][-1], csv["Fy_N"][-1], csv["Fz_N"][-1]], rtol=1e-12)
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     assert info["settings"]["units"] == 3 and "murfs_wall" in info["timings_s"]
     assert main(["compare-force", str(tmp_path / "run" / "force.csv"), str(tmp_path / "run" / "force.csv")]) == 0
@@ -347,3 +354,21 @@ def test_stored_activation_maxima_are_what_the_simulation_gives():
     fast, slow = activation_maxima("shorten_fast"), activation_maxima("shorten_slow")
     # thesis Figs. 3.1-3.3: fast A up to ~2 uM, slow up to ~9 uM
     assert 1.0 < fast["razumova/A_2"] < 3.0 and 5.0 < slow["razumova/A_2"] < 12.0
+
+
+def test_mpi_two_ranks_give_the_serial_result_exactly(tmp_path):
+    """mpiexec -n 2: the MURFs split over two ranks, rank 0 maps and solves; force.csv is the serial one."""
+    pytest.importorskip("mpi4py")
+    import shutil
+
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    mpiexec = shutil.which("mpiexec")
+    if mpiexec is None:
+        pytest.skip("mpi4py is installed but no mpiexec is on PATH")
+    cfg = _tiny(tmp_path, "m", duration=20.0, t_phys=10.0)
+    simulate_muscle(cfg, tmp_path / "serial")
+    proc = subprocess.run([mpiexec, "-n", "2", sys.executable, "-m", "myoforge", "simulate-muscle", str(cfg),
+                           "--out", str(tmp_path / "mpi"), "--mpi"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (tmp_path / "mpi" / "force.csv").read_text() == (tmp_path / "serial" / "force.csv").read_text()

@@ -21,6 +21,7 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     E = 0.8                    # constant
     frequency_hz = 20.0        # FES with a ramp or a constant drive
     table = [[0.0, 0.5, 20.0], [100.0, 0.6, 30.0]]   # rows of (time ms, E, frequency Hz)
+    vtu_every_ms = 10.0        # ParaView series (series/muscle.pvd): every so many ms; 0: none
 
     [mechanics]
     c1_MPa = 1.65e-3           # Mooney-Rivlin, Lee et al. via the review in docs/whole_muscle.md
@@ -60,7 +61,7 @@ _KEYS = {
     "activation": {"mode": str, "RR": float, "Ge": float, "MFR_first": float, "MFR_last": float, "PFR_first": float,
                    "PFRD": float, "CV": float, "seed": int},
     "protocol": {"duration_ms": float, "t_phys_ms": float, "drive": str, "E_start": float, "E_end": float,
-                 "E": float, "frequency_hz": float, "table": list},
+                 "E": float, "frequency_hz": float, "table": list, "vtu_every_ms": float},
     "mechanics": {"c1_MPa": float, "c2_MPa": float, "sigma_active_MPa": float, "sigma_passive_MPa": float,
                   "tol": float},
     "murf": {"length_mm": float, "dx_mm": float, "dt_ms": float, "fast_model": str, "slow_model": str,
@@ -142,6 +143,8 @@ class SimulationConfig:
                 raise err("[protocol] table", "row times must increase")
             if any(len(r) == 3 and not r[2] > 0 for r in rows):
                 raise err("[protocol] table", "frequencies must be > 0")
+        if "vtu_every_ms" in p and not (p["vtu_every_ms"] >= 0 and p["vtu_every_ms"] == round(p["vtu_every_ms"])):
+            raise err("[protocol] vtu_every_ms", f"must be a whole number of ms >= 0, got {p['vtu_every_ms']!r}")
         if "frequency_hz" in p and not 0 < p["frequency_hz"] <= 1000:
             raise err("[protocol] frequency_hz", f"must lie in (0, 1000], got {p['frequency_hz']!r}")
         if a.get("mode") == "fes" and drive != "table" and "frequency_hz" not in p:
@@ -215,6 +218,58 @@ class SimulationConfig:
                               crossbridges_total=2.0)
 
 
+class ParaViewSeries:
+    """``series/muscle.pvd`` + VTU files every ``every`` ms, for ParaView (thesis Fig. 5.4): the deformed
+    mesh (displacement, A_2 per element), the grid points (A_2) and the force vector (one point on the
+    distal face's centroid)."""
+
+    def __init__(self, folder, wm, fibres, every: float):
+        self.folder, self.wm, self.fibres, self.every = Path(folder), wm, fibres, float(every)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.entries = []
+
+    def __call__(self, t, u, p, g2, pts2, F):
+        import meshio
+
+        if abs(t / self.every - round(t / self.every)) > 1e-9:
+            return
+        from ..fem import VTK_HEX27
+
+        mech = self.wm.mechanics
+        m = mech.mesh
+        w = mech.wdet / mech.wdet.sum(axis=1, keepdims=True)
+        tag = f"{int(round(t)):06d}"
+        mesh_file = self.folder / f"muscle_{tag}.vtu"
+        meshio.Mesh(m.nodes + u, [("hexahedron27", m.elements[:, VTK_HEX27])],
+                    point_data={"displacement": u},
+                    cell_data={"A2_normalised": [np.sum(w * g2, axis=1)]}).write(mesh_file)
+        # the force vector, as a point on the distal face's centroid carrying it (ParaView: Glyph)
+        centre = m.nodes[self.wm.distal].mean(axis=0, keepdims=True)
+        meshio.Mesh(centre, [("vertex", np.array([[0]]))],
+                    point_data={"force_N": np.asarray(F, dtype=float).reshape(1, 3)}).write(
+            self.folder / f"force_{tag}.vtu")
+        pts_file = self.folder / f"points_{tag}.vtu"
+        n = len(self.fibres.x)
+        meshio.Mesh(self.fibres.x, [("vertex", np.arange(n).reshape(-1, 1))],
+                    point_data={"A2_normalised": np.asarray(pts2, dtype=float)}).write(pts_file)
+        self.entries.append((t, mesh_file.name, pts_file.name))
+
+    def finish(self) -> Path:
+        from ..io import atomic_write
+
+        lines = ['<?xml version="1.0"?>', '<VTKFile type="Collection" version="0.1">', "  <Collection>"]
+        # every file in the folder, so a resumed run lists the steps written before the interruption too
+        found = sorted(self.folder.glob("muscle_*.vtu"))
+        for f in found:
+            tag = f.stem.split("_")[1]
+            for part, name in enumerate((f.name, f"points_{tag}.vtu", f"force_{tag}.vtu")):
+                lines.append(f'    <DataSet timestep="{int(tag)}" part="{part}" file="{name}"/>')
+        lines += ["  </Collection>", "</VTKFile>", ""]
+        path = self.folder / "muscle.pvd"
+        atomic_write(path, lambda f: f.write("\n".join(lines)), text=True)
+        return path
+
+
 def load_configuration(path):
     """(MuscleConfig, SimulationConfig, the text) from one TOML file."""
     path = Path(path)
@@ -231,26 +286,45 @@ def load_configuration(path):
             SimulationConfig.from_dict(data, source=str(path)), text)
 
 
-def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = False, processes: int | None = None):
-    """Run the configuration and write the run folder; returns (MuscleResult, {what: path})."""
+def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = False, processes: int | None = None,
+                    mpi: bool = False):
+    """Run the configuration and write the run folder; returns (MuscleResult, {what: path}).
+
+    ``mpi``: the MURFs over the MPI ranks of ``mpiexec -n N`` (mpi4py, ``pip install myoforge[mpi]``);
+    rank 0 does the rest and writes the folder, the other ranks return (None, {})."""
     from ..io import atomic_write
     from .force import plot_force, write_force_csv
     from .simulation import WholeMuscle
 
     mcfg, scfg, text = load_configuration(config)
+    rank = 0
+    if mpi:
+        try:
+            from mpi4py import MPI
+        except ImportError:
+            raise ValueError("--mpi needs mpi4py and an MPI library: pip install 'myoforge[mpi]' "
+                             "(mpi4py and the mpich wheel), then mpiexec -n N myoforge simulate-muscle ...") from None
+        rank = MPI.COMM_WORLD.Get_rank()
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out}: exists and is not a folder")
+        out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     structure = build_muscle(mcfg)
     t_structure = time.perf_counter() - t0
     wm = WholeMuscle(structure, scfg.trains(len(structure.units)), murf=scfg.murf_settings(),
                      material=scfg.material(), t_phys=scfg.t_phys(), duration=scfg.duration(),
-                     processes=processes or scfg.murf.get("processes", 1), tol=scfg.mechanics.get("tol", 1e-8))
+                     processes=processes or scfg.murf.get("processes", 1), tol=scfg.mechanics.get("tol", 1e-8),
+                     mpi=mpi)
+    every = scfg.protocol.get("vtu_every_ms", 10.0)
+    series = ParaViewSeries(out / "series", wm, structure.fibres, every) if rank == 0 and every > 0 else None
     t1 = time.perf_counter()
-    result = wm.run(checkpoint=out, resume=resume, progress=progress, keep_fields=True)
+    result = wm.run(checkpoint=out, resume=resume, progress=progress and rank == 0, keep_fields=True,
+                    each_ms=series)
     wall = time.perf_counter() - t1
+    if result is None:  # an MPI rank other than 0
+        return None, {}
     paths = {"force": write_force_csv(out / "force.csv", result.t, result.force, result.fibre_sum)}
     r2 = plot_force(out / "force.png", result.t, result.magnitude, result.spikes, result.slow,
                     title=f"{Path(config).name}: {len(result.slow)} motor units, {scfg.activation.get('mode', 'physiological')}")
@@ -272,4 +346,6 @@ def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = Fals
             "spikes_per_unit": [len(s) for s in result.spikes]}
     atomic_write(out / "run.json", lambda f: f.write(json.dumps(info, indent=2, default=float) + "\n"), text=True)
     paths["run"] = out / "run.json"
+    if series is not None:
+        paths["paraview"] = series.finish()
     return result, paths

@@ -173,6 +173,48 @@ class MurfPool:
             self._pool = None
 
 
+class MpiMurfPool(MurfPool):
+    """The MURFs over MPI ranks (``mpiexec -n N``, mpi4py): unit u runs on rank u mod N; rank 0 gathers
+    A_1, A_2 and the states and does the mapping and the mechanics.  Every rank computes the same firing
+    trains (same seeds), so only MURF results travel."""
+
+    def __init__(self, slow, settings: MurfSettings, comm=None):
+        super().__init__(slow, settings, processes=1)
+        if comm is None:
+            from mpi4py import MPI
+
+            comm = MPI.COMM_WORLD
+        self.comm = comm
+        self.rank, self.size = comm.Get_rank(), comm.Get_size()
+        self.mine = [u for u in range(len(self.slow)) if u % self.size == self.rank]
+
+    def advance(self, t0, t1, spikes, progress=None):
+        duration = t1 - t0
+        width = self.settings.options.get("stimulus_duration", FibreParameters().stimulus_duration)
+        local = {}
+        for u in self.mine:
+            rel = np.asarray(spikes[u], dtype=float) - t0
+            local[u] = _advance_murf((self.settings.model(self.slow[u]), self.settings, self.states[u],
+                                      rel[rel > -width], duration))
+        gathered = self.comm.gather(local, root=0)
+        for u, r in local.items():
+            self.states[u] = r[2]
+        self.cpu_seconds += sum(r[3] for r in local.values())
+        if self.rank != 0:
+            return None, None
+        results = {}
+        for part in gathered:
+            results.update(part)
+        self.states = [results[u][2] for u in range(len(self.slow))]
+        self.cpu_seconds += sum(r[3] for u, r in results.items() if u not in local)
+        return (np.stack([results[u][0] for u in range(len(self.slow))]),
+                np.stack([results[u][1] for u in range(len(self.slow))]))
+
+    def share(self, states):
+        """After a resume on rank 0: every rank gets the MURF states."""
+        self.states = self.comm.bcast(states, root=0)
+
+
 # -- the coupled run -----------------------------------------------------------------------------------
 
 @dataclass
@@ -200,7 +242,8 @@ class WholeMuscle:
 
     def __init__(self, structure: MuscleStructure, trains: FiringTrains, *, murf: MurfSettings | None = None,
                  material: MuscleMaterial | None = None, t_phys: float = 100.0, duration: float = 500.0,
-                 dt_mech: float = 1.0, processes: int = 1, tol: float = 1e-8, maxima: dict | None = None):
+                 dt_mech: float = 1.0, processes: int = 1, tol: float = 1e-8, maxima: dict | None = None,
+                 mpi: bool = False):
         from ..cell import _check_number
 
         _check_number("t_phys", t_phys, positive=True)
@@ -223,7 +266,8 @@ class WholeMuscle:
             raise ValueError("the muscle mesh needs proximal and distal faces to fix (isometric)")
         self.fixed = [(nodes[f], c, 0.0) for f in ("proximal", "distal") for c in range(3)]
         self.distal = nodes["distal"]
-        self.pool = MurfPool(units.slow, self.murf, processes)
+        self.pool = MpiMurfPool(units.slow, self.murf) if mpi else MurfPool(units.slow, self.murf, processes)
+        self.rank = self.pool.rank if mpi else 0
         self.map = ActivationMap.build(structure.fibres, units.fibre_unit, len(units), self.pool.x,
                                        len(mm.mesh.elements))
         self.maxima = {}  # fibre type (slow?) -> (A_1 max, A_2 max), in the order the fibre records them
@@ -276,6 +320,18 @@ class WholeMuscle:
         self.trains.restore(meta["trains"])
         return meta["interval"], u, p, meta["rows"]
 
+    def _run_worker(self, n_int, resume):
+        """An MPI rank other than 0: the same trains, its own MURFs, nothing else."""
+        k0, trains = self.pool.comm.bcast(None, root=0)
+        if trains is not None:
+            self.trains.restore(trains)
+        self.pool.share(None)
+        for k in range(k0, n_int):
+            t0, t1 = k * self.t_phys, (k + 1) * self.t_phys
+            self.trains.advance(t0, t1)
+            self.pool.advance(t0, t1, [np.asarray(s) for s in self.trains.spikes])
+        return None
+
     def settings(self) -> dict:
         mat = self.material
         return {"t_phys": self.t_phys, "duration": self.duration, "murf": {
@@ -287,17 +343,24 @@ class WholeMuscle:
             "units": len(self.pool.slow), "tol": self.tol}
 
     def run(self, checkpoint: str | os.PathLike | None = None, resume: bool = False, progress: bool = False,
-            keep_fields: bool = False) -> MuscleResult:
+            keep_fields: bool = False, each_ms=None) -> MuscleResult:
+        """The coupled run.  ``each_ms(t, u, p, A2_gauss, A2_points, F)`` is called after every mechanics
+        solve (e.g. to write a ParaView series); ``checkpoint`` is a folder for the checkpoint."""
         n_int = int(round(self.duration / self.t_phys))
         show = progress and sys.stderr.isatty()
         mech = self.mechanics
         u = np.zeros((mech.mesh.n_nodes, 3))
         p = np.zeros(mech.mesh.n_pressure)
         rows, k0 = [], 0
+        if self.rank != 0:
+            return self._run_worker(n_int, resume)
         if resume:
             if checkpoint is None or not self._checkpoint_path(checkpoint).exists():
                 raise ValueError(f"--resume: no checkpoint in {checkpoint}")
             k0, u, p, rows = self._load_checkpoint(checkpoint)
+        if isinstance(self.pool, MpiMurfPool):
+            self.pool.comm.bcast((k0, self.trains.state() if resume else None), root=0)
+            self.pool.share(self.pool.states)
         timing = {"murfs_wall": 0.0, "mapping": 0.0, "mechanics": 0.0, "newton_iterations": 0}
         fields_out = None
         try:
@@ -325,6 +388,8 @@ class WholeMuscle:
                     timing["newton_iterations"] += sol.stats["newton_iterations"]
                     fa = self.material.sigma_active * 0.4897959183673469 * float(pts2 @ self._point_proj)
                     rows.append([t0 + j + 1.0, *map(float, F), fa])
+                    if each_ms is not None:
+                        each_ms(t0 + j + 1.0, u, p, g2, pts2, F)
                     if show:
                         print(f"\rinterval {k + 1}/{n_int}: mechanics {j + 1}/{A1.shape[1]} ms, |F| = "
                               f"{np.linalg.norm(F):.4g} N   ", end="", file=sys.stderr, flush=True)

@@ -8,7 +8,7 @@
                             [--firing-times T1,T2,...] [--split godunov|strang] [--save out.npz] [--plot out.png]
     myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
     myoforge build-muscle CONFIG.toml --out DIR [--plot-units 1,5,10]
-    myoforge simulate-muscle CONFIG.toml --out DIR [--resume] [--processes N]
+    myoforge simulate-muscle CONFIG.toml --out DIR [--resume] [--processes N]   (mpiexec -n N ... --mpi)
     myoforge compare-force A.csv B.csv
     myoforge cache info | clean [--all]
 
@@ -253,7 +253,9 @@ def _cmd_simulate_muscle(args):
     from myoforge.runtime.muscle.run import simulate_muscle
 
     result, paths = simulate_muscle(args.config, args.out, resume=args.resume, progress=True,
-                                    processes=args.processes)
+                                    processes=args.processes, mpi=args.mpi)
+    if result is None:  # an MPI rank other than 0: rank 0 reports
+        return 0
     from myoforge.runtime.muscle.force import polyfit6
 
     m = result.magnitude
@@ -384,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     s.add_argument("--processes", type=_number("positive", integer=True), default=None,
                    help="worker processes for the MURFs (default: [murf] processes, else 1)")
+    s.add_argument("--mpi", action="store_true",
+                   help="MURFs over the MPI ranks of mpiexec -n N (pip install 'myoforge[mpi]')")
     s.set_defaults(func=_cmd_simulate_muscle)
 
     s = sub.add_parser("compare-force", help="R^2 of each trace's 6th-order fit and their RMS difference")
