@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import importlib.util
 import sys
-import tomllib
 import types
 from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the build requirements bring tomli
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -98,6 +98,8 @@ def load_parameter_file(parameter_file) -> dict:
     for key, value in table.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise CellMLError(f"{path}: '{key}' must be a number, got {value!r}")
+        if value != value or value in (float("inf"), float("-inf")):
+            raise CellMLError(f"{path}: '{key}' must be a finite number, got {value!r}")
         out[str(key)] = float(value)
     return out
 

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import sys
 import time as _time
+import warnings
 from typing import Mapping
 
 import numpy as np
-from scipy.integrate import odeint
+from scipy.integrate import ODEintWarning, odeint
 
 from .errors import IntegrationError
 from .kernels import Kernel
@@ -304,8 +305,10 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         times = np.concatenate([[a], t_eval[out_k:k_end]])
         if times[-1] != b:
             times = np.append(times, b)
-        sol, info = odeint(f, y, times, Dfun=jf, tfirst=True, rtol=rtol_v, atol=atol_v, hmax=max_step,
-                           mxstep=max_steps, full_output=True, printmessg=False)
+        with warnings.catch_warnings():  # a failure is reported below, by us, with the time and state
+            warnings.simplefilter("ignore", ODEintWarning)
+            sol, info = odeint(f, y, times, Dfun=jf, tfirst=True, rtol=rtol_v, atol=atol_v, hmax=max_step,
+                               mxstep=max_steps, full_output=True, printmessg=False)
         ok = info["message"].startswith("Integration successful")
         finite = np.all(np.isfinite(sol), axis=1)
         if ok and not finite.all():
@@ -315,7 +318,9 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
             _raise_failure(kernel, f"the solution became non-finite (NaN or inf) between t = "
                            f"{times[k_bad - 1]:.6g} and {times[k_bad]:.6g}", float(times[k_bad - 1]), last_seen, p, u)
         if not ok:
-            t_fail = float(info["tcur"][-1]) if len(info.get("tcur", [])) else a
+            # tcur holds the time reached at each output; before the first output it is 0: the last time
+            # the right-hand side was evaluated is where the integrator really was
+            t_fail = max(float(np.max(info["tcur"])) if len(info.get("tcur", [])) else a, float(last_seen[0]), a)
             _raise_failure(kernel, f"LSODA failed: {info['message']}", t_fail, last_seen, p, u)
         stats["steps"] += int(info["nst"][-1])
         stats["rhs_evaluations"] += int(info["nfe"][-1])

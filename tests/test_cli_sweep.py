@@ -145,3 +145,35 @@ def test_a_failed_series_step_returns_the_steps_before_it(monkeypatch):
     with pytest.raises(SeriesError) as info:
         mech.quasi_static_series(acts, fixed, right)
     assert info.value.step == 2 and info.value.forces.shape == (2, 3) and info.value.solution is not None
+
+
+def test_a_nan_in_a_parameter_file_is_refused_naming_the_entry(tmp_path):
+    from myoforge.codegen import CellMLError
+    from myoforge.codegen.pipeline import load_parameter_file
+
+    f = tmp_path / "values.toml"
+    f.write_text('"membrane/g" = nan\n')
+    with pytest.raises(CellMLError, match="'membrane/g' must be a finite number"):
+        load_parameter_file(f)
+
+
+def test_lsoda_reports_the_time_it_failed_at_not_zero(tmp_path):
+    """dx/dt = x^2 from x(0) = 1 blows up at t = 1: LSODA's failure names a time near 1."""
+    from myoforge.codegen import compile_model
+    from myoforge.runtime import IntegrationError, Kernel, simulate
+
+    f = tmp_path / "blowup.cellml"
+    f.write_text('''<?xml version="1.0"?>
+<model xmlns="http://www.cellml.org/cellml/2.0#" name="blowup">
+  <component name="main">
+    <variable name="t" units="dimensionless"/>
+    <variable name="x" units="dimensionless" initial_value="1"/>
+    <math xmlns="http://www.w3.org/1998/Math/MathML">
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>x</ci></apply><apply><times/><ci>x</ci><ci>x</ci></apply></apply>
+    </math>
+  </component>
+</model>''')
+    k = Kernel(compile_model(f))
+    with pytest.raises(IntegrationError) as info:
+        simulate(k, 2.0, dt_out=2.0, backend="lsoda")
+    assert 0.9 < info.value.t <= 1.0 + 1e-6, info.value.t

@@ -321,3 +321,31 @@ def test_any_kernel_with_a_voltage_and_a_stimulus(fresh_cache):
     # at the end of the 0.1 ms pulse the stimulated end is depolarised, and the depolarisation spreads
     assert r.V[1, 0] > r.V[1, -1] + 1.0
     assert r.V[1, 2] > r.V[0, 2] + 0.1
+
+
+# -- tests that catch one-line mutations (hardening issue, item 10) ------------------------------------
+
+def test_three_node_matrices_against_hand_assembly():
+    """Linear elements, 3 nodes, spacing h, coefficient c: M = c h/6 [[2,1,0],[1,4,1],[0,1,2]] and
+    K = c/h [[1,-1,0],[-1,2,-1],[0,-1,1]], assembled by hand (a mass matrix with the right row sums but
+    wrong entries changed the CV by 2.2 % and passed the row-sum test)."""
+    h, c = 0.3, 1.7
+    d, e = tridiagonal_matrices(3, h, c, "mass")
+    assert np.allclose(d, c * h / 6 * np.array([2.0, 4.0, 2.0])) and np.allclose(e, c * h / 6 * np.array([1.0, 1.0]))
+    d, e = tridiagonal_matrices(3, h, c, "mass", lumped=True)
+    assert np.allclose(d, c * h * np.array([0.5, 1.0, 0.5])) and np.allclose(e, 0.0)
+    d, e = tridiagonal_matrices(3, h, c, "stiffness")
+    assert np.allclose(d, c / h * np.array([1.0, 2.0, 1.0])) and np.allclose(e, -c / h * np.array([1.0, 1.0]))
+
+
+@pytest.mark.parametrize("splitting, theta, coupling, cv", [
+    ("godunov", 1.0, "lagged", 1.8416),      # docs/fibre_cv_study.md, dx 0.0625 mm, dt 0.01 ms
+    ("strang", 0.5, "implicit", 1.9146),
+])
+def test_converged_conduction_velocities_are_pinned_to_their_documented_digits(splitting, theta, coupling, cv):
+    """The CVs of docs/fibre_cv_study.md at dx = 0.0625 mm within 0.3 %: a 1 % change (a conductivity,
+    the implicit coupling's effective sigma, the stimulus) fails.  The band is wider than the study's
+    4 digits only by the round-off of a different machine's libm."""
+    r = simulate_fibre("shorten_fast", 24.0, dx=0.0625, dt=0.01, splitting=splitting, theta=theta,
+                       coupling=coupling, dt_record=0.5)
+    assert r.conduction_velocity(8.0, 24.0) == pytest.approx(cv, rel=3e-3)

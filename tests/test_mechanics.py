@@ -384,3 +384,22 @@ def test_generated_kernel_equals_the_hand_written_law():
     assert (lam < 0.84).any() and ((lam > 1) & (lam < 1.4)).any() and (lam > 1.4).any()
     for a, b in zip(c, py):
         assert np.allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
+def test_fibre_stress_beyond_rest_length_against_the_closed_form(backend):
+    """At lambda = 1.2 the passive term counts: sigma_f = (A1 + A2)/140 * 0.3 * 0.05 (e^{6.6*0.2} - 1)
+    + A2/A2max * 0.3 * f_active(1.2), with the numbers written out (a normaliser of 14 instead of 140
+    passed every test at lambda <= 1, where the passive term is zero)."""
+    from myoforge.runtime.mechanics import material_response
+
+    lam = 1.2
+    F = np.diag([lam, lam ** -0.5, lam ** -0.5])[None]
+    mat = MuscleMaterial(c1=0.02, c2=0.03, A2_max=10.0)
+    out = material_response(mat, F, np.zeros(1), np.array([[1.0, 0.0, 0.0]]), np.array([3.0]), np.array([5.0]),
+                            backend=backend)
+    L = 1.4
+    f_act = -25.0 / (4 * L * L) * lam ** 2 + 25.0 / (2 * L) * lam - 5.25
+    expected = 8.0 / 140.0 * 0.3 * 0.05 * (np.exp(6.6 * 0.2) - 1.0) + 0.5 * 0.3 * f_act
+    assert out[3][0] == pytest.approx(lam, rel=1e-12)
+    assert out[4][0] == pytest.approx(expected, rel=1e-10)

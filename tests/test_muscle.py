@@ -512,3 +512,24 @@ def test_an_inverted_user_mesh_and_an_oversized_grid_are_refused_before_growth(t
     with pytest.raises(ConfigError, match=r"\[fibres\] gp_spacing_mm: about .* mechanical grid points"):
         build_muscle(tmp_path / "fine.toml")
     assert time.perf_counter() - t0 < 30
+
+
+@pytest.mark.parametrize("percent, expected", [(50.0, 5), (30.0, 3), (0.0, 0), (100.0, 10), (54.0, 5), (56.0, 6)])
+def test_weighting_percentage_takes_the_nearest_whole_units(percent, expected):
+    """Ten equal units: the weighted share is the whole number of units nearest the percentage (an
+    off-by-one gave 6 units, 60 %, for 50 %, and only 0 and 100 % were tested)."""
+    from myoforge.runtime.muscle.motor_units import _weighted_units
+
+    sizes = np.full(10, 12)
+    got = _weighted_units(sizes, np.arange(10), percent, np.random.default_rng(0))
+    assert len(got) == expected and len(set(got.tolist())) == expected
+    uneven = np.array([5, 10, 20, 40, 80])
+    got = _weighted_units(uneven, np.arange(5), 50.0, np.random.default_rng(1))
+    share = uneven[got].sum() / uneven.sum()
+    best = min(abs(uneven[list(s)].sum() / uneven.sum() - 0.5) for s in _prefixes(uneven, np.random.default_rng(1)))
+    assert abs(share - 0.5) == pytest.approx(best)
+
+
+def _prefixes(sizes, rng):
+    order = rng.permutation(np.arange(len(sizes)))
+    return [order[:k] for k in range(len(sizes) + 1)]

@@ -245,3 +245,29 @@ def test_unconvertible_units_across_a_connection_warn_and_pass_the_value(tmp_pat
     notes = [str(w) for w in a.warnings if "units-mismatch" in w.message]
     assert len(notes) == 1 and "a/k in 'mV'" in notes[0] and "b/k in 'second'" in notes[0]
     assert compiled(f).rhs(0.0, np.array([1.0]))[0] == 2.0
+
+
+def test_the_repaired_minute_is_sixty_seconds_in_a_conversion(tmp_path):
+    """k = 30 per minute, connected to a component that uses it per second: the analyser converts it to
+    0.5 per second, so dx/dt = -0.5 x (a 'minute' repaired as 6 s would give -5 x, and the test of the
+    warning text alone let that through)."""
+    text = (HEAD.replace('xmlns:cmeta="http://www.cellml.org/metadata/1.0#" ', '') +
+            '<units name="per_s"><unit units="second" exponent="-1"/></units>\n'
+            '<units name="per_minute"><unit units="minute" exponent="-1"/></units>\n'
+            '<component name="source">\n'
+            '  <variable name="k" units="per_minute" initial_value="30" public_interface="out"/>\n'
+            '</component>\n'
+            '<component name="c">\n'
+            '  <variable name="t" units="second"/>\n'
+            '  <variable name="x" units="dimensionless" initial_value="2"/>\n'
+            '  <variable name="k" units="per_s" public_interface="in"/>\n'
+            f'  <math {MATHNS}>\n'
+            '    <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>x</ci></apply>\n'
+            '      <apply><times/><apply><minus/><ci>k</ci></apply><ci>x</ci></apply></apply>\n'
+            '  </math>\n</component>\n'
+            '<connection><map_components component_1="source" component_2="c"/>'
+            '<map_variables variable_1="k" variable_2="k"/></connection>\n</model>\n')
+    f = tmp_path / "minute.cellml"
+    f.write_text(text)
+    m = compiled(f)
+    assert m.rhs(0.0, np.array([2.0]))[0] == pytest.approx(-0.5 * 2.0, rel=1e-14)
