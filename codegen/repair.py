@@ -28,6 +28,12 @@ line.  None changes the model's mathematics:
     a CDATA section (``<![CDATA[a<b]]>``) is rewritten as the same character
     data, escaped (``a&lt;b``): identical XML content, and libcellml 0.7
     aborts the process on CDATA.
+``plus-sign``
+    a number attribute with a leading ``+`` (``exponent="+2"``, which
+    libcellml's parser refuses) loses the sign: the same number.
+``duplicate-connection``
+    the same ``map_variables`` pair repeated inside one ``<connection>``
+    (libcellml: "Connection ... is not unique"): the repeat is dropped.
 
 """
 from __future__ import annotations
@@ -227,9 +233,36 @@ class _Repairer:
                       f"units '{u}' used but not defined; defined as {note}")
 
 
+    def plus_sign(self):
+        attr = re.compile(r"""\b(exponent|multiplier|initial_value)\s*=\s*(["'])\+([0-9.])""")
+        for m in attr.finditer(self.masked):
+            self.edit(m.start(3) - 1, m.start(3), "", m.start(), "plus-sign",
+                      f"{m.group(1)} written with a leading '+'; the same number without it")
+
+    def duplicate_mappings(self):
+        conn = re.compile(r"<connection\b[^>]*>(.*?)</connection\s*>", re.S)
+        mapping = re.compile(r"<map_variables\b([^>]*?)(?:/>|>\s*</map_variables\s*>)", re.S)
+        v1 = re.compile(r"""variable_1\s*=\s*["']([^"']+)["']""")
+        v2 = re.compile(r"""variable_2\s*=\s*["']([^"']+)["']""")
+        for m in conn.finditer(self.masked):
+            seen = set()
+            for mm in mapping.finditer(self.masked, m.start(1), m.end(1)):
+                a, b = v1.search(mm.group(1)), v2.search(mm.group(1))
+                if a is None or b is None:
+                    continue
+                key = (a.group(1), b.group(1))
+                if key in seen:
+                    self.edit(mm.start(), mm.end(), "", mm.start(), "duplicate-connection",
+                              f"the mapping of '{key[0]}' to '{key[1]}' repeated in one connection (libcellml: "
+                              "'Connection ... is not unique') removed")
+                seen.add(key)
+
+
 def repair(text: str, file: str) -> tuple[str, list[Issue]]:
     """Return the repaired text and one warning per repair."""
     r = _Repairer(text, file)
+    r.plus_sign()
+    r.duplicate_mappings()
     r.e_notation()
     r.math_metadata()
     r.ids()

@@ -218,6 +218,7 @@ def simulate(
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if kernel.n_states == 0:
         backend = "none"  # an algebraic model: nothing to integrate, outputs below
+    chosen = backend == "auto"
     if backend == "auto":
         uniform_rtol = bool(np.all(rtol_v == rtol_v[0]))
         backend = "cvode" if cvode_available() and _cvode_inputs(proto_list) and uniform_rtol else "lsoda"
@@ -238,8 +239,26 @@ def simulate(
         stats = {"steps": 0, "rhs_evaluations": 0, "jacobian_evaluations": 0, "lu_factorisations": 0,
                  "segments": 0, "method_switches": 0}
     elif backend == "cvode":
-        states_out, stats = _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
-                                             max_steps_per_segment, show, options)
+        try:
+            states_out, stats = _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
+                                                 max_steps_per_segment, show, options)
+        except IntegrationError as exc:
+            if not chosen:
+                raise
+            # backend="auto": LSODA (Adams/BDF switching, dense Jacobian) succeeds on some models where CVODE's
+            # BDF does not; try it, and say so.  If it fails too, both failures are reported.
+            first = str(exc).splitlines()[0]
+            try:
+                states_out, stats = _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v,
+                                                     max_step, max_steps_per_segment, show)
+            except IntegrationError as exc2:
+                # both failed: report CVODE's failure (its state and culprit), and that LSODA failed too
+                raise IntegrationError(f"{first} (backend auto: LSODA was tried next and failed too: "
+                                       f"{str(exc2).splitlines()[0].split(': ', 1)[-1]})",
+                                       exc.t, exc.state, exc.inputs, exc.culprit) from None
+            backend = "lsoda"
+            stats["fallback"] = f"CVODE failed ({first}); integrated with LSODA instead"
+            warnings.warn(f"{kernel.name}: {stats['fallback']}", stacklevel=2)
     else:
         states_out, stats = _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
                                              max_steps_per_segment, show)

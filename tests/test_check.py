@@ -22,9 +22,10 @@ EXPECTED = {
                         "initial values missing and IP3R equations that do not determine their variables"),
     "herz-bonhoeffer": ("rejected", ["component 'vI', variable 'vI'", "--parameter-file"],
                         "initial values and rate constants missing (a parameter file makes it run)"),
-    "razumova-bukatina": ("simulation_failed", ["first non-finite rate: d(equations/D)/dt"],
-                          "x_0 = 1e-16 in the exposure makes exp() overflow at t ~ 1 ms; libcellml's "
-                          "generated Python raises OverflowError at the same state"),
+    "razumova-bukatina": ("simulation_failed", ["At t = 0.001", "first non-finite rate: d(equations/"],
+                          "x_0 = 1e-16 in the exposure makes exp() overflow once the sarcomere-length ramp "
+                          "(1-2 ms, now integrated, no longer stepped over) starts; libcellml's generated Python "
+                          "+ Radau cut at the same edges raises OverflowError there too"),
     # valve switching without event location: CVODE stalls near t = 0.5 s with the default Jacobian
     # reuse and the fresh-Jacobian retry gets through on this machine; whether it does depends on the
     # last bits of libm (it did not with CV_ONE_STEP output), so a reported failure is accepted too

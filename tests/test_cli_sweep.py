@@ -177,3 +177,33 @@ def test_lsoda_reports_the_time_it_failed_at_not_zero(tmp_path):
     with pytest.raises(IntegrationError) as info:
         simulate(k, 2.0, dt_out=2.0, backend="lsoda")
     assert 0.9 < info.value.t <= 1.0 + 1e-6, info.value.t
+
+
+def test_info_takes_a_bundled_name_and_names_the_outputs(capsys):
+    assert main(["info", "shorten_fast"]) == 0
+    out = capsys.readouterr().out
+    assert "shorten_fast.cellml" in out and "possible outputs): " in out and "wal_environment/I_ionic_s" in out
+
+
+def test_roles_for_a_bundled_model_are_refused_not_ignored(capsys):
+    rc = main([*CELL, "--output", "wal_environment/I_T"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "bundled shorten_fast was built with" in err and "shorten_fast.cellml" in err
+
+
+def test_auto_backend_falls_back_to_lsoda_and_says_so(monkeypatch):
+    from myoforge.runtime import IntegrationError, Kernel, simulate
+    from myoforge.runtime import cell
+
+    if not cell.cvode_available():
+        pytest.skip("CVODE backend not built")
+
+    def failing(*a, **k):
+        raise IntegrationError("shorten_fast: CVODE failed: CV_CONV_FAILURE (injected)", 1.0)
+
+    monkeypatch.setattr(cell, "_integrate_cvode", failing)
+    with pytest.warns(UserWarning, match="integrated with LSODA instead"):
+        r = simulate(Kernel("shorten_fast"), 2.0)
+    assert r.stats["backend"] == "lsoda" and "CV_CONV_FAILURE" in r.stats["fallback"]
+    with pytest.raises(IntegrationError):
+        simulate(Kernel("shorten_fast"), 2.0, backend="cvode")  # asked for by name: no fallback

@@ -271,3 +271,49 @@ def test_the_repaired_minute_is_sixty_seconds_in_a_conversion(tmp_path):
     f.write_text(text)
     m = compiled(f)
     assert m.rhs(0.0, np.array([2.0]))[0] == pytest.approx(-0.5 * 2.0, rel=1e-14)
+
+
+def test_a_plus_signed_exponent_is_repaired_to_the_same_number(tmp_path):
+    """libcellml's parser refuses exponent="+2" although the model it builds is fine (own-models issue)."""
+    extra = '<units name="m2"><unit units="metre" exponent="+2"/></units>\n'
+    f = _decay(tmp_path, extra=extra)
+    with pytest.raises(CellMLError):
+        analyse_model(f, strict=True)
+    a = analyse_model(f)
+    notes = [str(w) for w in a.warnings if "repaired (plus-sign)" in str(w)]
+    assert len(notes) == 1 and "exponent" in notes[0] and re.search(rf"{re.escape(str(f))}:\d+:", notes[0])
+    new, _ = repair(f.read_text(), str(f))
+    assert 'exponent="2"' in new and 'exponent="+2"' not in new
+
+
+def test_a_repeated_variable_mapping_is_dropped(tmp_path):
+    """The same map_variables twice in one connection: libcellml refuses the file ('Connection ... is not
+    unique'); the repeat is dropped and the model is the one the author meant: dx/dt = -k g x."""
+    text = (HEAD +
+            '<units name="per_s"><unit units="second" exponent="-1"/></units>\n'
+            '<component name="source">\n'
+            '  <variable name="k" units="per_s" initial_value="0.25" public_interface="out"/>\n'
+            '  <variable name="g" units="dimensionless" initial_value="3" public_interface="out"/>\n'
+            '</component>\n'
+            '<component name="c">\n'
+            '  <variable name="t" units="second"/>\n'
+            '  <variable name="x" units="dimensionless" initial_value="2"/>\n'
+            '  <variable name="k" units="per_s" public_interface="in"/>\n'
+            '  <variable name="g" units="dimensionless" public_interface="in"/>\n'
+            f'  <math {MATHNS}>\n'
+            '    <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>x</ci></apply>\n'
+            '      <apply><times/><apply><minus/><ci>k</ci></apply><ci>g</ci><ci>x</ci></apply></apply>\n'
+            '  </math>\n</component>\n'
+            '<connection><map_components component_1="source" component_2="c"/>'
+            '<map_variables variable_1="k" variable_2="k"/><map_variables variable_1="g" variable_2="g"/>\n'
+            '  <map_variables variable_1="k" variable_2="k" /></connection>\n'
+            '</model>\n')
+    f = tmp_path / "dup.cellml"
+    f.write_text(text)
+    with pytest.raises(CellMLError, match="not unique"):
+        analyse_model(f, strict=True)
+    a = analyse_model(f)
+    notes = [str(w) for w in a.warnings if "repaired (duplicate-connection)" in str(w)]
+    assert len(notes) == 1 and f"{f}:" in notes[0], [str(w) for w in a.warnings]
+    m = compiled(f)
+    assert m.rhs(0.0, np.array([2.0]))[0] == pytest.approx(-0.25 * 3.0 * 2.0, rel=1e-14)

@@ -48,3 +48,38 @@ def test_rewrite_leaves_non_removable_alone():
     v = sp.Symbol("v", real=True)
     expr = (v + 41) / (1 - sp.exp(-(v + 40) / 7))  # numerator does not vanish at the root
     assert not _rewrite(expr, set()).has(ZOverExpm1)
+
+
+def test_jacobian_of_a_fractional_power_is_finite_where_the_function_is(tmp_path):
+    """d/dy (a y)^2.5 is 2.5 a (a y)^1.5: 0 at y = 0.  sympy's own form, 2.5 (a y)^2.5 / y, is 0 * inf = NaN
+    there, and a metabolic state starting at 0 then failed under CVODE (own-models issue)."""
+    import numpy as np
+
+    from myoforge.runtime import Kernel, simulate
+    from conftest import compiled
+
+    f = tmp_path / "power.cellml"
+    f.write_text('''<?xml version="1.0"?>
+<model xmlns="http://www.cellml.org/cellml/2.0#" name="power">
+  <component name="main">
+    <variable name="t" units="dimensionless"/>
+    <variable name="y" units="dimensionless" initial_value="0"/>
+    <variable name="a" units="dimensionless" initial_value="3"/>
+    <math xmlns="http://www.w3.org/1998/Math/MathML" xmlns:cellml="http://www.cellml.org/cellml/2.0#">
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>y</ci></apply>
+        <apply><minus/><cn cellml:units="dimensionless">1</cn>
+          <apply><power/><apply><times/><ci>a</ci><ci>y</ci></apply><cn cellml:units="dimensionless">2.5</cn></apply></apply></apply>
+    </math>
+  </component>
+</model>''')
+    m = compiled(f)
+    assert np.all(np.isfinite(m.jacobian(0.0, np.array([0.0]))))
+    for y in (0.0, 0.1, 0.7):
+        h = 1e-7
+        fd = (m.rhs(0.0, np.array([y + h]))[0] - m.rhs(0.0, np.array([max(y - h, 0.0)]))[0]) / (y + h - max(y - h, 0.0))
+        assert m.jacobian(0.0, np.array([y]))[0] == pytest.approx(fd, rel=1e-5, abs=1e-6)
+    from myoforge.runtime.cell import cvode_available
+
+    backend = "cvode" if cvode_available() else "lsoda"
+    r = simulate(Kernel(m), 2.0, backend=backend)  # CVODE failed at t = 0 with the NaN entry
+    assert np.all(np.isfinite(r.states)) and r.stats["backend"] == backend

@@ -22,6 +22,34 @@ def _sanitise(name: str) -> str:
     return name.replace("/", ".")
 
 
+class _Power(sp.Function):
+    """b**e with a constant, non-integer e, differentiated as e*b**(e - 1) (see :func:`_diff`)."""
+
+    nargs = 2
+
+    def fdiff(self, argindex=1):
+        if argindex != 1:
+            raise sp.ArgumentIndexError(self, argindex)
+        b, e = self.args
+        return e * _Power(b, e - 1)
+
+
+def _is_constant_power(e) -> bool:
+    return e.is_Pow and e.exp.is_number and not e.exp.is_integer
+
+
+def _diff(expr, s):
+    """d expr/d s, with powers b**e (constant, non-integer e) differentiated as e*b**(e-1)*db.
+
+    sympy writes d/dy (a y)**2.5 as 2.5 (a y)**2.5 / y, which is 0 * inf = NaN at y = 0 where the
+    function and its derivative are finite (a metabolic state starting at 0 then fails under CVODE)."""
+    if not expr.has(sp.Pow) or not any(_is_constant_power(p) for p in expr.atoms(sp.Pow)):
+        return sp.diff(expr, s)
+    masked = expr.replace(_is_constant_power, lambda p: _Power(p.base, p.exp))
+    d = sp.diff(masked, s)
+    return d.replace(lambda e: isinstance(e, _Power), lambda e: sp.Pow(e.args[0], e.args[1]))
+
+
 def _gradient(expr, own_states, grads, sidx, states, make_symbol):
     """Sparse gradient {j: expr} of ``expr`` w.r.t. the states."""
     fs = expr.free_symbols
@@ -36,13 +64,13 @@ def _gradient(expr, own_states, grads, sidx, states, make_symbol):
     for j in sorted(cols):
         term = sp.Integer(0)
         if states[j] in fs:
-            term += sp.diff(expr, states[j])
+            term += _diff(expr, states[j])
         for s in fs:
             g = grads.get(s)
             if g is None or j not in g:
                 continue
             if s not in partial_cache:
-                partial_cache[s] = sp.diff(expr, s)
+                partial_cache[s] = _diff(expr, s)
             if partial_cache[s] != 0:
                 term += partial_cache[s] * g[j]
         if term != 0:

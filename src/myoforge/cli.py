@@ -79,10 +79,28 @@ def _roles(parser):
                         help="algebraic variable computed by the outputs kernel; repeatable")
 
 
+def _bundled_file(model: str):
+    """The CellML file of a bundled model named ``model`` (when no such path exists), else None."""
+    if Path(model).exists() or model.endswith(".cellml"):
+        return None
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    import myoforge.cellml_models as bundled
+
+    folder = Path(bundled.__file__).parent
+    models = tomllib.loads((folder / "models.toml").read_text())
+    if model in models:
+        return folder / models[model]["file"]
+    return None
+
+
 def _cmd_info(args):
     from myoforge.codegen.pipeline import describe
 
-    d = describe(args.model, args.strict, args.parameter_file)
+    path = _bundled_file(args.model) or args.model
+    d = describe(path, args.strict, args.parameter_file)
     print(f"model {d['name']} ({d['file']}), CellML {d['cellml_version']}, analyser type {d['type']}")
     print(f"variable of integration: {d['voi']}")
     print(f"{len(d['states'])} states:")
@@ -92,7 +110,7 @@ def _cmd_info(args):
     print(f"{len(d['constants'])} constants (possible parameters):")
     for name, units, value in d["constants"]:
         print(f"  {name} [{units}] = {value}")
-    print(f"{len(d['algebraic'])} algebraic variables (possible outputs)")
+    print(f"{len(d['algebraic'])} algebraic variables (possible outputs): {', '.join(d['algebraic']) or 'none'}")
     for issue in d["issues"]:
         print(f"  {issue}")
     return 0
@@ -122,6 +140,13 @@ def _load_kernel(model: str, roles, strict=False, parameter_file=None):
     from myoforge.runtime import Kernel, bundled_names
 
     if model in bundled_names() or not (model.endswith(".cellml") or Path(model).exists()):
+        if any(roles):
+            k = Kernel(model)
+            raise ValueError(
+                f"--input/--parameter/--output choose the roles of a CellML file's variables at generation; the "
+                f"bundled {model} was built with inputs {', '.join(k.input_names) or 'none'}, parameters "
+                f"{', '.join(k.parameter_names) or 'none'} and outputs {', '.join(k.output_names) or 'none'}: give "
+                f"the CellML file ({_bundled_file(model) or 'its path'}) to choose others")
         return Kernel(model)
     from myoforge.codegen import compile_model
 
