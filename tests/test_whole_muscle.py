@@ -363,7 +363,8 @@ def test_mpi_two_ranks_give_the_serial_result_exactly(tmp_path):
 
     from myoforge.runtime.muscle.run import simulate_muscle
 
-    mpiexec = shutil.which("mpiexec")
+    beside = Path(sys.executable).parent / "mpiexec"  # the mpich wheel's launcher, where pip put it
+    mpiexec = shutil.which("mpiexec") or (str(beside) if beside.exists() else None)
     if mpiexec is None:
         pytest.skip("mpi4py is installed but no mpiexec is on PATH")
     cfg = _tiny(tmp_path, "m", duration=20.0, t_phys=10.0)
@@ -372,3 +373,49 @@ def test_mpi_two_ranks_give_the_serial_result_exactly(tmp_path):
                            "--out", str(tmp_path / "mpi"), "--mpi"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (tmp_path / "mpi" / "force.csv").read_text() == (tmp_path / "serial" / "force.csv").read_text()
+
+
+def test_the_pi_controller_against_a_first_order_plant():
+    """A plant F = 10 E (N) held over each 10 ms interval: the PI loop settles on the target 6 N with
+    no steady error (integral action), E stays in [0, 1], and an unreachable target does not wind up."""
+    from myoforge.runtime.muscle.activation import ClosedLoopDrive, TargetTable
+
+    d = ClosedLoopDrive(TargetTable(np.array([0.0]), np.array([6.0])), Kp=0.02, Ki=2.0)
+    F = 0.0
+    for k in range(300):
+        F = 10.0 * d.E(k * 10.0)
+        d.update((k + 1) * 10.0, F, 10.0)
+    assert F == pytest.approx(6.0, rel=1e-3) and 0.0 <= d.value <= 1.0
+    high = ClosedLoopDrive(TargetTable(np.array([0.0]), np.array([50.0])), Kp=0.02, Ki=2.0)
+    for k in range(100):
+        high.update((k + 1) * 10.0, 10.0 * high.E(k * 10.0), 10.0)
+    assert high.value == 1.0 and high.Ki * high.integral < 1.0 + 0.02 * 40  # no wind-up past saturation
+    high.target = TargetTable(np.array([0.0]), np.array([5.0]))
+    high.update(1010.0, 10.0, 10.0)
+    assert high.value < 1.0  # leaves saturation at once when the target drops
+
+
+def test_closed_loop_run_raises_the_drive_toward_a_target(tmp_path):
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    p = tmp_path / "cl.toml"
+    p.write_text(TINY.format(duration=30.0, t_phys=10.0).replace('drive = "ramp"', 'drive = "closed_loop"\n'
+                 'target = [[0.0, 50.0], [30.0, 50.0]]\nKp = 0.002\nKi = 0.4').replace("E_start = 0.6\n", "E_start = 0.2\n"))
+    simulate_muscle(p, tmp_path / "cl")
+    hist = json.loads((tmp_path / "cl" / "run.json").read_text())["drive_history"]  # (t, F, target, next E)
+    assert len(hist) == 3 and all(h[1] < h[2] for h in hist)                # the force stays below 50 N
+    assert all(b[3] > a[3] for a, b in zip(hist, hist[1:])) and 0.2 < hist[0][3] < hist[-1][3] < 1.0  # E rises
+
+
+def test_a_short_coupled_run_reproduces_the_stored_trace(tmp_path):
+    """Regression (tests/reference/make_whole_muscle_reference.py says how the trace was made and why it
+    is not a correctness reference): 3 units, 30 ms, to 1e-6 of the peak force."""
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    ref = read_force_csv(HERE / "reference" / "whole_muscle_small.csv")
+    simulate_muscle(_tiny(tmp_path, "s", duration=30.0, t_phys=10.0), tmp_path / "s")
+    got = read_force_csv(tmp_path / "s" / "force.csv")
+    assert np.array_equal(got["time_ms"], ref["time_ms"])
+    scale = np.abs(ref["F_N"]).max()
+    for col in ("Fx_N", "Fy_N", "Fz_N", "F_N", "fibre_sum_N"):
+        assert np.max(np.abs(got[col] - ref[col])) <= 1e-6 * scale, col

@@ -165,6 +165,69 @@ class TableDrive(Drive):
                                           for i, (a, b) in enumerate(zip(self.times, self.values))]}
 
 
+@dataclass
+class ClosedLoopDrive(Drive):
+    """E(t) from a PI controller on a target force (step 5 of thesis 5.1: "comparison with F_in").
+
+    E is held constant over each interval; at the interval's end the run reports the force it
+    measured (:meth:`update`), and the next interval's drive is
+    ``E = clip(E_start + Kp e + Ki sum(e dt), 0, 1)`` with ``e = target(t) - F`` in newtons and dt in
+    seconds.  ``target`` is a :class:`Drive`-like callable of time (ms) giving newtons; the integral is
+    not wound up while E is clipped (conditional integration)."""
+
+    target: object
+    Kp: float = 0.01          # 1/N
+    Ki: float = 0.1           # 1/(N s)
+    E_start: float = 0.0
+    value: float = None
+    integral: float = 0.0
+    history: list = field(default_factory=list)  # (t ms, measured N, target N, next E)
+
+    def __post_init__(self):
+        if self.value is None:
+            self.value = self.E_start
+
+    def E(self, t):
+        return self.value
+
+    def update(self, t: float, force: float, dt: float) -> float:
+        goal = float(self.target(t))
+        e = goal - float(force)
+        trial = self.integral + e * dt / 1000.0
+        raw = self.E_start + self.Kp * e + self.Ki * trial
+        new = min(max(raw, 0.0), 1.0)
+        if new == raw:  # conditional integration: no wind-up at the limits
+            self.integral = trial
+        self.value = new
+        self.history.append((float(t), float(force), goal, new))
+        return new
+
+    def state(self) -> dict:
+        return {"value": self.value, "integral": self.integral, "history": self.history}
+
+    def restore(self, state: dict) -> None:
+        self.value, self.integral = float(state["value"]), float(state["integral"])
+        self.history = [tuple(h) for h in state["history"]]
+
+    def describe(self):
+        return {"kind": "closed_loop", "Kp": self.Kp, "Ki": self.Ki, "E_start": self.E_start,
+                "target": getattr(self.target, "describe", lambda: {"kind": "callable"})()}
+
+
+@dataclass
+class TargetTable:
+    """A target force (N) linear between (time ms, force N) points, constant outside."""
+
+    times: np.ndarray
+    forces: np.ndarray
+
+    def __call__(self, t):
+        return float(np.interp(t, self.times, self.forces))
+
+    def describe(self):
+        return {"kind": "table", "rows": [[float(a), float(b)] for a, b in zip(self.times, self.forces)]}
+
+
 # -- the recruitment model ----------------------------------------------------------------------------
 
 @dataclass
@@ -325,10 +388,12 @@ class FiringTrains:
 
     # -- checkpoints --------------------------------------------------------------------------------
     def state(self) -> dict:
-        """JSON-able state: pending spikes, the stimulator, every unit's random stream, the spikes so far."""
+        """JSON-able state: pending spikes, the stimulator, every unit's random stream, the spikes so far,
+        and the drive's own state (a closed-loop controller's)."""
         return {"next_spike": [None if np.isnan(v) else float(v) for v in self.next_spike],
                 "next_pulse": self.next_pulse, "spikes": self.spikes,
-                "rngs": [g.bit_generator.state for g in self._rngs]}
+                "rngs": [g.bit_generator.state for g in self._rngs],
+                "drive": self.drive.state() if hasattr(self.drive, "state") else None}
 
     def restore(self, state: dict) -> None:
         self.next_spike = np.array([np.nan if v is None else v for v in state["next_spike"]], dtype=float)
@@ -336,3 +401,5 @@ class FiringTrains:
         self.spikes = [list(s) for s in state["spikes"]]
         for g, s in zip(self._rngs, state["rngs"]):
             g.bit_generator.state = s
+        if state.get("drive") is not None and hasattr(self.drive, "restore"):
+            self.drive.restore(state["drive"])

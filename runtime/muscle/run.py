@@ -22,6 +22,10 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     frequency_hz = 20.0        # FES with a ramp or a constant drive
     table = [[0.0, 0.5, 20.0], [100.0, 0.6, 30.0]]   # rows of (time ms, E, frequency Hz)
     vtu_every_ms = 10.0        # ParaView series (series/muscle.pvd): every so many ms; 0: none
+    # drive = "closed_loop": E from a PI controller on a target force, updated every t_phys_ms
+    target = [[0.0, 0.0], [500.0, 8.0]]   # rows of (time ms, force N), linear in between
+    Kp = 0.01                  # 1/N
+    Ki = 0.1                   # 1/(N s); E_start is the controller's offset
 
     [mechanics]
     c1_MPa = 1.65e-3           # Mooney-Rivlin, Lee et al. via the review in docs/whole_muscle.md
@@ -52,7 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .activation import ConstantDrive, FiringTrains, Ramp, Recruitment, StepRamp, TableDrive
+from .activation import (ClosedLoopDrive, ConstantDrive, FiringTrains, Ramp, Recruitment, StepRamp, TableDrive,
+                         TargetTable)
 from .config import ConfigError, MuscleConfig, _toml, build_muscle
 
 SIMULATION_TABLES = ("activation", "protocol", "mechanics", "murf")
@@ -61,7 +66,8 @@ _KEYS = {
     "activation": {"mode": str, "RR": float, "Ge": float, "MFR_first": float, "MFR_last": float, "PFR_first": float,
                    "PFRD": float, "CV": float, "seed": int},
     "protocol": {"duration_ms": float, "t_phys_ms": float, "drive": str, "E_start": float, "E_end": float,
-                 "E": float, "frequency_hz": float, "table": list, "vtu_every_ms": float},
+                 "E": float, "frequency_hz": float, "table": list, "vtu_every_ms": float, "target": list,
+                 "Kp": float, "Ki": float},
     "mechanics": {"c1_MPa": float, "c2_MPa": float, "sigma_active_MPa": float, "sigma_passive_MPa": float,
                   "tol": float},
     "murf": {"length_mm": float, "dx_mm": float, "dt_ms": float, "fast_model": str, "slow_model": str,
@@ -123,8 +129,21 @@ class SimulationConfig:
         if duration / 1.0 > 200000:
             raise err("[protocol] duration_ms", f"{duration:g} ms is more than 200 s of mechanics solves")
         drive = p.get("drive", "step_ramp")
-        if drive not in ("step_ramp", "ramp", "constant", "table"):
-            raise err("[protocol] drive", f"must be step_ramp, ramp, constant or table, got {drive!r}")
+        if drive not in ("step_ramp", "ramp", "constant", "table", "closed_loop"):
+            raise err("[protocol] drive", f"must be step_ramp, ramp, constant, table or closed_loop, got {drive!r}")
+        if drive == "closed_loop":
+            rows = p.get("target")
+            if not rows or not all(isinstance(r, list) and len(r) == 2 and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in r)
+                    for r in rows):
+                raise err("[protocol] target", "closed_loop needs target = rows of [time ms, force N]")
+            if any(b[0] <= a[0] for a, b in zip(rows, rows[1:])):
+                raise err("[protocol] target", "row times must increase")
+            if a.get("mode") == "fes":
+                raise err("[protocol] drive", "closed_loop drives physiological recruitment (mode = \"physiological\")")
+        for key in ("Kp", "Ki"):
+            if key in p and not p[key] >= 0:
+                raise err(f"[protocol] {key}", f"must be >= 0, got {p[key]!r}")
         for key in ("E_start", "E_end", "E"):
             if key in p and not 0 <= p[key] <= 1.5:
                 raise err(f"[protocol] {key}", f"a normalised drive must lie in [0, 1.5], got {p[key]!r}")
@@ -182,6 +201,10 @@ class SimulationConfig:
         hz = p.get("frequency_hz")
         if kind == "constant":
             return ConstantDrive(p["E"], hz)
+        if kind == "closed_loop":
+            rows = np.asarray(p["target"], dtype=float)
+            return ClosedLoopDrive(TargetTable(rows[:, 0], rows[:, 1]), Kp=p.get("Kp", 0.01), Ki=p.get("Ki", 0.1),
+                                   E_start=p.get("E_start", 0.0))
         if kind == "table":
             rows = np.asarray(p["table"], dtype=float)
             return TableDrive(rows[:, 0], rows[:, 1], rows[:, 2] if rows.shape[1] == 3 else None)
@@ -343,7 +366,8 @@ def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = Fals
             "final_force_N": float(result.magnitude[-1]), "grid_points_beyond_murf": result.beyond_murf,
             "grid_points": int(len(structure.fibres.x)), "fibres": int(len(structure.fibres)),
             "timings_s": {"structure": t_structure, "run_wall": wall, **result.timings}, "resumed": resume,
-            "spikes_per_unit": [len(s) for s in result.spikes]}
+            "spikes_per_unit": [len(s) for s in result.spikes],
+            "drive_history": getattr(wm.trains.drive, "history", None)}
     atomic_write(out / "run.json", lambda f: f.write(json.dumps(info, indent=2, default=float) + "\n"), text=True)
     paths["run"] = out / "run.json"
     if series is not None:

@@ -330,6 +330,8 @@ class WholeMuscle:
             t0, t1 = k * self.t_phys, (k + 1) * self.t_phys
             self.trains.advance(t0, t1)
             self.pool.advance(t0, t1, [np.asarray(s) for s in self.trains.spikes])
+            if hasattr(self.trains.drive, "update"):  # rank 0 measured the force: take its controller state
+                self.trains.drive.restore(self.pool.comm.bcast(None, root=0))
         return None
 
     def settings(self) -> dict:
@@ -393,6 +395,10 @@ class WholeMuscle:
                     if show:
                         print(f"\rinterval {k + 1}/{n_int}: mechanics {j + 1}/{A1.shape[1]} ms, |F| = "
                               f"{np.linalg.norm(F):.4g} N   ", end="", file=sys.stderr, flush=True)
+                if hasattr(self.trains.drive, "update"):  # closed loop: the next interval's E from this force
+                    self.trains.drive.update(t1, float(np.linalg.norm(F)), self.t_phys)
+                    if isinstance(self.pool, MpiMurfPool):
+                        self.pool.comm.bcast(self.trains.drive.state(), root=0)
                 if keep_fields:
                     fields_out = (u.copy(), g2.copy())
                 if checkpoint is not None:
