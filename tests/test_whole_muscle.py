@@ -315,6 +315,7 @@ def test_cli_run_folder_and_compare(tmp_path, capsys):
     ("[mechanics]\nc1_MPa = -1\n", r"\[mechanics\] c1_MPa: must be > 0"),
     ("[murf]\nfast_model = \"nope\"\n", r"\[murf\] fast_model: no bundled model"),
     ("[murf]\nlengthmm = 3\n", r"\[murf\] lengthmm: unknown key"),
+    ("[mechanics]\nattachments = \"glued\"\n", r"\[mechanics\] attachments: must be"),
 ])
 def test_simulation_configuration_errors(tmp_path, text, message):
     from myoforge.runtime.muscle import ConfigError
@@ -419,3 +420,25 @@ def test_a_short_coupled_run_reproduces_the_stored_trace(tmp_path):
     scale = np.abs(ref["F_N"]).max()
     for col in ("Fx_N", "Fy_N", "Fz_N", "F_N", "fibre_sum_N"):
         assert np.max(np.abs(got[col] - ref[col])) <= 1e-6 * scale, col
+
+
+def test_rigid_attachments_transmit_the_fibre_sum():
+    """With the aponeurosis and the fibre origins held (rigid, as tendon and bone are ~1000x stiffer than
+    muscle), uniformly activated fibres cannot shorten: the tendon-side reaction is the fibres' summed
+    force projected on the line of action, D^2 sigma_active f_active(1) sum_f |d_f . line|, to 2 %.
+    With only the end faces held (the thesis), the soft matrix lets the fibres shorten and the force is
+    a small fraction of it (docs/whole_muscle.md)."""
+    s = build_muscle(MuscleConfig.from_dict({}))
+    fb = s.fibres
+    line = s.muscle.line_of_action()
+    d = fb.end - fb.x[fb.offsets[:-1]]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    fibre_sum = fb.diameter ** 2 * 0.3 * float(f_active(1.0)[0]) * np.abs(d @ line).sum()
+    forces = {}
+    for att in ("ends", "aponeurosis_and_origins"):
+        wm = WholeMuscle(s, FiringTrains(Recruitment(len(s.units)), ConstantDrive(0.0)), attachments=att)
+        wm.mechanics.set_activation(1.0, 1.0)
+        sol = wm.mechanics.solve(wm.fixed, load_steps=4)
+        forces[att] = float(np.linalg.norm(wm.mechanics.reaction_force(sol.u, sol.p, wm.distal)))
+    assert forces["aponeurosis_and_origins"] == pytest.approx(fibre_sum, rel=0.02)
+    assert forces["ends"] < 0.1 * fibre_sum

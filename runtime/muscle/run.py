@@ -33,6 +33,9 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     sigma_active_MPa = 0.3     # thesis 3.1.3
     sigma_passive_MPa = 0.3
     tol = 1e-8
+    attachments = "ends"       # the thesis: proximal and distal faces fixed; "aponeurosis": also the fibres'
+                               # end faces (a rigid aponeurosis continuous with the tendon; force on both);
+                               # "aponeurosis_and_origins": and their start faces (see docs/whole_muscle.md)
 
     [murf]
     length_mm = 32.0           # thesis 4.1
@@ -69,7 +72,7 @@ _KEYS = {
                  "E": float, "frequency_hz": float, "table": list, "vtu_every_ms": float, "target": list,
                  "Kp": float, "Ki": float},
     "mechanics": {"c1_MPa": float, "c2_MPa": float, "sigma_active_MPa": float, "sigma_passive_MPa": float,
-                  "tol": float},
+                  "tol": float, "attachments": str},
     "murf": {"length_mm": float, "dx_mm": float, "dt_ms": float, "fast_model": str, "slow_model": str,
              "processes": int},
 }
@@ -171,6 +174,9 @@ class SimulationConfig:
                       "(frequency_hz, or a table with a frequency column)")
         if a.get("mode") == "fes" and drive == "table" and len(p["table"][0]) != 3:
             raise err("[protocol] table", "FES needs a frequency column: rows of [time ms, E, frequency Hz]")
+        if m.get("attachments", "ends") not in ("ends", "aponeurosis", "aponeurosis_and_origins"):
+            raise err("[mechanics] attachments", "must be ends, aponeurosis or aponeurosis_and_origins, got "
+                      f"{m['attachments']!r}")
         for key in ("c1_MPa", "c2_MPa", "sigma_active_MPa", "sigma_passive_MPa", "tol"):
             if key in m and not m[key] > 0:
                 raise err(f"[mechanics] {key}", f"must be > 0, got {m[key]!r}")
@@ -339,7 +345,7 @@ def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = Fals
     wm = WholeMuscle(structure, scfg.trains(len(structure.units)), murf=scfg.murf_settings(),
                      material=scfg.material(), t_phys=scfg.t_phys(), duration=scfg.duration(),
                      processes=processes or scfg.murf.get("processes", 1), tol=scfg.mechanics.get("tol", 1e-8),
-                     mpi=mpi)
+                     mpi=mpi, attachments=scfg.mechanics.get("attachments", "ends"))
     every = scfg.protocol.get("vtu_every_ms", 10.0)
     series = ParaViewSeries(out / "series", wm, structure.fibres, every) if rank == 0 and every > 0 else None
     t1 = time.perf_counter()

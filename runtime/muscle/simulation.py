@@ -243,7 +243,7 @@ class WholeMuscle:
     def __init__(self, structure: MuscleStructure, trains: FiringTrains, *, murf: MurfSettings | None = None,
                  material: MuscleMaterial | None = None, t_phys: float = 100.0, duration: float = 500.0,
                  dt_mech: float = 1.0, processes: int = 1, tol: float = 1e-8, maxima: dict | None = None,
-                 mpi: bool = False):
+                 mpi: bool = False, attachments: str = "ends"):
         from ..cell import _check_number
 
         _check_number("t_phys", t_phys, positive=True)
@@ -264,8 +264,22 @@ class WholeMuscle:
         nodes = {"proximal": np.asarray(mm.proximal_nodes), "distal": np.asarray(mm.distal_nodes)}
         if not (len(nodes["proximal"]) and len(nodes["distal"])):
             raise ValueError("the muscle mesh needs proximal and distal faces to fix (isometric)")
-        self.fixed = [(nodes[f], c, 0.0) for f in ("proximal", "distal") for c in range(3)]
-        self.distal = nodes["distal"]
+        # attachments: "ends" (the thesis: proximal and distal faces fixed); "aponeurosis" (also the faces the
+        # fibres end on, a rigid aponeurosis continuous with the distal tendon; the force is the reaction on
+        # both); "aponeurosis_and_origins" (and the faces the fibres start from: rigid origins on bone/fascia)
+        if attachments not in ("ends", "aponeurosis", "aponeurosis_and_origins"):
+            raise ValueError(f"attachments must be ends, aponeurosis or aponeurosis_and_origins, got {attachments!r}")
+        self.attachments = attachments
+        held, tendon = [nodes["proximal"], nodes["distal"]], [nodes["distal"]]
+        if attachments != "ends":
+            apo = np.unique(np.concatenate([mm.compartment_face_nodes(c, "end") for c in range(len(mm.compartments))]))
+            held.append(apo)
+            tendon.append(apo)
+        if attachments == "aponeurosis_and_origins":
+            held += [mm.compartment_face_nodes(c, "seed") for c in range(len(mm.compartments))]
+        held = np.unique(np.concatenate(held))
+        self.fixed = [(held, c, 0.0) for c in range(3)]
+        self.distal = np.unique(np.concatenate(tendon))
         self.pool = MpiMurfPool(units.slow, self.murf) if mpi else MurfPool(units.slow, self.murf, processes)
         self.rank = self.pool.rank if mpi else 0
         self.map = ActivationMap.build(structure.fibres, units.fibre_unit, len(units), self.pool.x,
@@ -341,6 +355,7 @@ class WholeMuscle:
             "slow_model": self.murf.slow_model, "options": self.murf.options},
             "material": {"c1": mat.c1, "c2": mat.c2, "sigma_active": mat.sigma_active,
                          "sigma_passive": mat.sigma_passive, "lambda_ofl": mat.lambda_ofl},
+            "attachments": self.attachments,
             "mode": self.trains.mode, "seed": self.trains.seed, "drive": self.trains.drive.describe(),
             "units": len(self.pool.slow), "tol": self.tol}
 
