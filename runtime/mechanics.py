@@ -76,6 +76,19 @@ def f_active(lam, lambda_ofl=1.4):
     return f, df
 
 
+def fibre_stress(mat: MuscleMaterial, lam, A1, A2):
+    """The fibre Cauchy stress of eqs. 3.50-3.52, the one place it is written in Python:
+    (sigma_f, d sigma_f / d lambda, its active part A2/A2max sigma_active f_active).
+
+    sigma_f = (A1 + A2)/crossbridges_total sigma_passive f_passive(lambda) + A2/A2max sigma_active f_active(lambda).
+    The C kernel (codegen/material.py) derives the same law symbolically; a test compares the two."""
+    fp, dfp = f_passive(lam, mat.lambda_ofl)
+    fa, dfa = f_active(lam, mat.lambda_ofl)
+    cp = (np.asarray(A1) + np.asarray(A2)) / mat.crossbridges_total * mat.sigma_passive
+    ca = np.asarray(A2) / mat.A2_max * mat.sigma_active
+    return cp * fp + ca * fa, cp * dfp + ca * dfa, ca * fa
+
+
 def _inv3(M):
     return np.linalg.inv(M)
 
@@ -124,9 +137,7 @@ def _material_c(kern, mat, F, p, a0, A1, A2):
     J = np.linalg.det(F)
     Ci = np.linalg.inv(C)
     lam = np.sqrt(np.einsum("...I,...IJ,...J->...", a0, C, a0))
-    fp, _ = f_passive(lam, mat.lambda_ofl)
-    fa, _ = f_active(lam, mat.lambda_ofl)
-    sig = (A1 + A2) / mat.crossbridges_total * mat.sigma_passive * fp + A2 / mat.A2_max * mat.sigma_active * fa
+    sig = fibre_stress(mat, lam, A1, A2)[0]
     return S, CC, -J[..., None, None] * Ci, lam, sig
 
 
@@ -138,12 +149,7 @@ def _material_numpy(mat: MuscleMaterial, F, p, a0, A1, A2):
     I1 = np.trace(C, axis1=-2, axis2=-1)
     lam2 = np.einsum("...I,...IJ,...J->...", a0, C, a0)
     lam = np.sqrt(lam2)
-    fp, dfp = f_passive(lam, mat.lambda_ofl)
-    fa, dfa = f_active(lam, mat.lambda_ofl)
-    cp = (A1 + A2) / mat.crossbridges_total * mat.sigma_passive
-    ca = A2 / mat.A2_max * mat.sigma_active
-    sig = cp * fp + ca * fa
-    dsig = cp * dfp + ca * dfa
+    sig, dsig, _ = fibre_stress(mat, lam, A1, A2)
     aa = np.einsum("...I,...J->...IJ", a0, a0)
     g = J * sig / lam2
     S = (2 * mat.c1 + 2 * mat.c2 * I1)[..., None, None] * I - 2 * mat.c2 * C \
@@ -527,8 +533,7 @@ class Mechanics:
         p_node[m.elements] = np.einsum("ab,eb->ea", N1n, p[m.corners])
         w = self.wdet / self.wdet.sum(axis=1, keepdims=True)
         cells = [("hexahedron27", m.elements[:, VTK_HEX27])]
-        mat = self.material
-        active = self.A2 / mat.A2_max * mat.sigma_active * f_active(lam, mat.lambda_ofl)[0]
+        active = fibre_stress(self.material, lam, self.A1, self.A2)[2]
         cell_data = {"fibre_stretch": [np.sum(w * lam, axis=1)], "fibre_stress": [np.sum(w * sig, axis=1)],
                      "active_stress": [np.sum(w * active, axis=1)]}
         if m.labels is not None:

@@ -29,7 +29,6 @@ interrupted run and gives the same trace, bit for bit.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -38,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fibre import UA_PER_CM2_PER_UA_PER_MM2, CellRoles, Fibre, FibreParameters  # noqa: F401
-from ..mechanics import Mechanics, MuscleMaterial
+from ..fibre import CellRoles, Fibre, FibreParameters
+from ..mechanics import Mechanics, MuscleMaterial, fibre_stress
 from .activation import FiringTrains
 from .config import MuscleStructure
 from .mapping import ActivationMap
@@ -383,7 +382,7 @@ class WholeMuscle:
         try:
             for k in range(k0, n_int):
                 t0, t1 = k * self.t_phys, (k + 1) * self.t_phys
-                spikes = self.trains.advance(t0, t1)
+                self.trains.advance(t0, t1)  # appends this interval's spikes to trains.spikes
                 c = time.perf_counter()
                 report = (lambda i, n: print(f"\rinterval {k + 1}/{n_int}: MURFs {i}/{n}", end="",
                                              file=sys.stderr, flush=True)) if show else None
@@ -403,7 +402,8 @@ class WholeMuscle:
                     F = mech.reaction_force(u, p, self.distal)
                     timing["mechanics"] += time.perf_counter() - c
                     timing["newton_iterations"] += sol.stats["newton_iterations"]
-                    fa = self.material.sigma_active * 0.4897959183673469 * float(pts2 @ self._point_proj)
+                    pts1 = self.map.grid_points(A1[:, j])
+                    fa = float(fibre_stress(self.material, 1.0, pts1, pts2)[0] @ self._point_proj)
                     rows.append([t0 + j + 1.0, *map(float, F), fa])
                     if each_ms is not None:
                         each_ms(t0 + j + 1.0, u, p, g2, pts2, F)
@@ -433,5 +433,3 @@ class WholeMuscle:
 # Mooney-Rivlin constants (MPa) of passive skeletal muscle: see docs/whole_muscle.md for the source
 DEFAULT_C1 = 1.65e-3
 DEFAULT_C2 = 3.35e-3
-F_ACTIVE_AT_1 = -25.0 / (4 * 1.4 ** 2) + 25.0 / (2 * 1.4) - 5.25  # f_active(1) with lambda_ofl = 1.4
-assert math.isclose(F_ACTIVE_AT_1, 0.4897959183673469)
