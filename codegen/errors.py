@@ -44,10 +44,21 @@ class CellMLError(CodegenError):
     with file, component and variable.
     """
 
+    #: issues shown in the message; the rest are counted (a 50 MB file of broken siblings printed 4.77 M lines)
+    SHOWN = 25
+
     def __init__(self, summary: str, issues: list[Issue] | tuple[Issue, ...] = ()):
         self.summary = summary
         self.issues = tuple(issues)
-        lines = [summary] + ["  " + str(i) for i in self.issues]
+        lines = [summary] + ["  " + str(i) for i in self.issues[:self.SHOWN]]
+        if len(self.issues) > self.SHOWN:
+            kinds: dict = {}
+            for i in self.issues[self.SHOWN:]:
+                key = i.message[:60]
+                kinds[key] = kinds.get(key, 0) + 1
+            common = sorted(kinds.items(), key=lambda kv: -kv[1])[:3]
+            lines.append(f"  ... and {len(self.issues) - self.SHOWN} more issues (all in .issues), most often: "
+                         + "; ".join(f"{n} x '{k}...'" for k, n in common))
         super().__init__("\n".join(lines))
 
 

@@ -29,6 +29,9 @@ cdef extern from "cvode_solver.h" nogil:
         int max_order
         long jac_eval_frequency
         long lsetup_frequency
+        double *bad_y
+        double *bad_t
+        int *bad_count
     int MF_N_STATS
     int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long *stats,
                        double *t_fail, char *message, int message_len)
@@ -40,7 +43,8 @@ STAT_NAMES = ("steps", "rhs_evaluations", "jacobian_evaluations", "lu_factorisat
 def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin_inputs, const double[::1] edges,
           const double[::1] t_out, double rtol, const double[::1] atol, double max_step, long max_steps,
           int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0):
-    """Integrate; returns (states at t_out, last state, stats dict, None) or (..., (t_fail, message))."""
+    """Integrate; returns (states at t_out, last state, stats dict, None) or (..., (t_fail, message, bad)),
+    bad = (t, state) of the last non-finite right-hand side (or None)."""
     caps = module.c_functions()
     cdef mf_problem pb
     cdef int n = module.N_STATES
@@ -78,11 +82,18 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     pb.max_order = max_order
     pb.jac_eval_frequency = jac_eval_frequency
     pb.lsetup_frequency = lsetup_frequency
+    bad = np.zeros(max(n, 1))
+    cdef double[::1] bad_y = bad
+    cdef double bad_t = 0.0
+    cdef int bad_count = 0
+    pb.bad_y = &bad_y[0]
+    pb.bad_t = &bad_t
+    pb.bad_count = &bad_count
     cdef int status
     with nogil:
         status = mf_cvode_solve(&pb, &y[0], &yo[0, 0] if t_out.shape[0] else NULL, stats, &t_fail, msg, 512)
     result_stats = {name: int(stats[i]) for i, name in enumerate(STAT_NAMES)}
     if status < 0:
         raise RuntimeError("CVODE set-up failed: " + msg.decode())
-    failure = (t_fail, msg.decode()) if status else None
+    failure = (t_fail, msg.decode(), (bad_t, bad[:n].copy()) if bad_count else None) if status else None
     return out, np.asarray(y), result_stats, failure

@@ -285,6 +285,12 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
     stats = {"steps": 0, "rhs_evaluations": 0, "jacobian_evaluations": 0, "lu_factorisations": 0,
              "segments": 0, "method_switches": 0}
     last_seen = [edges[0], y]
+    first_bad = []  # (t, state) of the first finite state whose right-hand side is not finite
+
+    def _watch(t, yy, rates):
+        if not first_bad and not np.isfinite(rates).all() and np.isfinite(yy).all():
+            first_bad.extend((t, yy.copy()))
+        return rates
     out_k = 0
     if t_eval[0] == edges[0]:
         states_out[0] = y
@@ -300,7 +306,7 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
 
             def f(t, yy):
                 last_seen[0], last_seen[1] = t, yy
-                return rhs_k(min(max(t, lo), hi), yy, p, u, dydt)
+                return _watch(t, yy, rhs_k(min(max(t, lo), hi), yy, p, u, dydt))
 
             def jf(t, yy):
                 return jac_k(min(max(t, lo), hi), yy, p, u, jac)
@@ -313,7 +319,7 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
 
             def f(t, yy):
                 last_seen[0], last_seen[1] = t, yy
-                return rhs_k(set_inputs(t), yy, p, u, dydt)
+                return _watch(t, yy, rhs_k(set_inputs(t), yy, p, u, dydt))
 
             def jf(t, yy):
                 return jac_k(set_inputs(t), yy, p, u, jac)
@@ -333,14 +339,14 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         if ok and not finite.all():
             # ODEPACK does not check for NaN: report the last output where the solution was finite
             k_bad = int(np.argmin(finite))
-            last_seen = [float(times[k_bad - 1]), sol[k_bad - 1]]
+            last_seen = first_bad if first_bad else [float(times[k_bad - 1]), sol[k_bad - 1]]
             _raise_failure(kernel, f"the solution became non-finite (NaN or inf) between t = "
-                           f"{times[k_bad - 1]:.6g} and {times[k_bad]:.6g}", float(times[k_bad - 1]), last_seen, p, u)
+                           f"{times[k_bad - 1]:.6g} and {times[k_bad]:.6g}", float(last_seen[0]), last_seen, p, u)
         if not ok:
             # tcur holds the time reached at each output; before the first output it is 0: the last time
             # the right-hand side was evaluated is where the integrator really was
             t_fail = max(float(np.max(info["tcur"])) if len(info.get("tcur", [])) else a, float(last_seen[0]), a)
-            _raise_failure(kernel, f"LSODA failed: {info['message']}", t_fail, last_seen, p, u)
+            _raise_failure(kernel, f"LSODA failed: {info['message']}", t_fail, first_bad or last_seen, p, u)
         stats["steps"] += int(info["nst"][-1])
         stats["rhs_evaluations"] += int(info["nfe"][-1])
         stats["jacobian_evaluations"] += int(info["nje"][-1])
@@ -421,21 +427,48 @@ def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         stats = stats2
         if failure is not None:
             failure = (failure[0], f"{failure[1]} (after a retry with a fresh Jacobian every step; the first "
-                                   f"attempt failed at t = {first[0]:.6g})")
+                                   f"attempt failed at t = {first[0]:.6g})", failure[2])
     if failure is not None:
-        t_fail, message = failure
-        u = np.array([pr.value(t_fail) for pr in proto_list])
-        _raise_failure(kernel, f"CVODE failed: {message}", t_fail, [t_fail, y_last], p, u)
+        t_fail, message, bad = failure
+        where = [t_fail, y_last]
+        if bad is not None:
+            # the right-hand side went non-finite in a trial step (CVODE then cuts the step until it gives up,
+            # with a message about tolerances or tout): report that state, where the NaN is
+            where = [bad[0], bad[1]]
+            message += (f" (the right-hand side was non-finite at t = {bad[0]:.6g}, last at the state below; "
+                        "CVODE cut its steps there)")
+            t_fail = bad[0]
+        u = np.array([pr.value(where[0]) for pr in proto_list])
+        _raise_failure(kernel, f"CVODE failed: {message}", t_fail, where, p, u)
     stats["method_switches"] = 0
     return states_out, stats
+
+
+def _first_bad_intermediate(kernel, t, y, p, u) -> str:
+    """', where the first non-finite intermediate is comp/var = nan' (the model re-evaluated at the failure
+    point with every intermediate kept, as Myokit does), or '' if the kernel has no debug evaluation."""
+    f = getattr(kernel.module, "intermediates", None)
+    if f is None:
+        return ""
+    with np.errstate(all="ignore"):
+        values = f(float(t), np.ascontiguousarray(y, dtype=float), np.ascontiguousarray(p, dtype=float),
+                   np.ascontiguousarray(u, dtype=float))
+    names = kernel.module.INTERMEDIATE_NAMES
+    # the model's own variables (component/variable), not the generator's common subexpressions
+    bad = [i for i in np.flatnonzero(~np.isfinite(values)) if "/" in names[i]]
+    if not bad:
+        return ""
+    return f", from the first non-finite intermediate {names[bad[0]]} = {float(values[bad[0]])!r}"
 
 
 def _raise_failure(kernel, message, t_fail, last_seen, p, u):
     y_last = np.array(last_seen[1], dtype=float)
     rates = kernel.module.rhs(float(last_seen[0]), y_last, p, u)
     bad = [kernel.state_names[i] for i in range(kernel.n_states) if not np.isfinite(rates[i])]
-    if bad:
-        culprit = f"d({bad[0]})/dt"
+    if not np.all(np.isfinite(y_last)):
+        culprit = f"the state {kernel.state_names[int(np.argmax(~np.isfinite(y_last)))]} itself is non-finite"
+    elif bad:
+        culprit = f"d({bad[0]})/dt" + _first_bad_intermediate(kernel, float(last_seen[0]), y_last, p, u)
     else:
         big = int(np.argmax(np.abs(rates)))
         culprit = f"none non-finite; largest rate d({kernel.state_names[big]})/dt = {rates[big]:.3g}"

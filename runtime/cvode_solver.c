@@ -26,6 +26,8 @@ typedef struct {
     double lo, hi;
     const int *indptr, *indices;
     int n, nnz;
+    double *bad_y, *bad_t;
+    int *bad_count;
 } mf_data;
 
 /* SUNDIALS prints its errors to stderr by default; keep the last one for our own message instead. */
@@ -52,7 +54,13 @@ static int f_cb(sunrealtype t, N_Vector y, N_Vector ydot, void *user)
     double *out = N_VGetArrayPointer(ydot);
     d->rhs(tc, N_VGetArrayPointer(y), d->p, d->u, out);
     for (int i = 0; i < d->n; ++i)
-        if (!isfinite(out[i])) return 1; /* recoverable: CVODE cuts the step */
+        if (!isfinite(out[i])) {
+            /* keep where it happened, so the failure report can re-evaluate the model there */
+            if (d->bad_y) memcpy(d->bad_y, N_VGetArrayPointer(y), sizeof(double) * d->n);
+            if (d->bad_t) *d->bad_t = tc;
+            if (d->bad_count) ++*d->bad_count;
+            return 1; /* recoverable: CVODE cuts the step */
+        }
     return 0;
 }
 
@@ -78,7 +86,9 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     N_Vector yv = NULL, atol = NULL;
     SUNMatrix A = NULL;
     SUNLinearSolver LS = NULL;
-    mf_data d = {pb->rhs, pb->jac, pb->inputs, pb->p, pb->u, 0.0, 0.0, pb->indptr, pb->indices, n, pb->nnz};
+    mf_data d = {pb->rhs, pb->jac, pb->inputs, pb->p, pb->u, 0.0, 0.0, pb->indptr, pb->indices, n, pb->nnz,
+                 pb->bad_y, pb->bad_t, pb->bad_count};
+    if (pb->bad_count) *pb->bad_count = 0;
     memset(stats, 0, sizeof(long) * MF_N_STATS);
     message[0] = '\0';
     *t_fail = pb->edges[0];

@@ -28,6 +28,9 @@ typedef struct {
     int max_order;          /* 0: CVODE's default (5) */
     long jac_eval_frequency; /* steps between Jacobian evaluations, 0: CVODE's default (51) */
     long lsetup_frequency;   /* steps between linear-solver set-ups, 0: CVODE's default (20) */
+    double *bad_y;           /* out, n (or NULL): the last state at which the right-hand side was non-finite */
+    double *bad_t;           /* out: its time */
+    int *bad_count;          /* out: how many non-finite right-hand-side evaluations there were */
 } mf_problem;
 
 /* Returns 0 on success, 1 on an integration failure (message, t_fail set), -1 on a set-up error.

@@ -207,3 +207,37 @@ def test_auto_backend_falls_back_to_lsoda_and_says_so(monkeypatch):
     assert r.stats["backend"] == "lsoda" and "CV_CONV_FAILURE" in r.stats["fallback"]
     with pytest.raises(IntegrationError):
         simulate(Kernel("shorten_fast"), 2.0, backend="cvode")  # asked for by name: no fallback
+
+
+@pytest.mark.parametrize("backend", ["lsoda", "cvode"])
+def test_a_nan_is_traced_to_the_state_rate_and_intermediate_that_made_it(tmp_path, backend):
+    """y' = -1 from y = 1, z' = s with s = sqrt(y): s becomes NaN after t = 1.  The failure names the time,
+    the rate d(main/z)/dt and the intermediate main/s (both backends said 'none non-finite' before, and
+    CVODE 'tout too far back')."""
+    from myoforge.codegen import compile_model
+    from myoforge.runtime import IntegrationError, Kernel, simulate
+    from myoforge.runtime.cell import cvode_available
+
+    if backend == "cvode" and not cvode_available():
+        pytest.skip("CVODE backend not built")
+    f = tmp_path / "sqrt.cellml"
+    f.write_text('''<?xml version="1.0"?>
+<model xmlns="http://www.cellml.org/cellml/2.0#" name="sqrtneg">
+  <component name="main">
+    <variable name="t" units="dimensionless"/>
+    <variable name="y" units="dimensionless" initial_value="1"/>
+    <variable name="z" units="dimensionless" initial_value="0"/>
+    <variable name="s" units="dimensionless"/>
+    <math xmlns="http://www.w3.org/1998/Math/MathML" xmlns:cellml="http://www.cellml.org/cellml/2.0#">
+      <apply><eq/><ci>s</ci><apply><root/><ci>y</ci></apply></apply>
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>y</ci></apply><cn cellml:units="dimensionless">-1</cn></apply>
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>z</ci></apply><ci>s</ci></apply>
+    </math>
+  </component>
+</model>''')
+    k = Kernel(compile_model(f, outputs=["main/s"]))
+    with pytest.raises(IntegrationError) as info:
+        simulate(k, 2.0, dt_out=0.5, backend=backend)
+    msg = str(info.value)
+    assert "d(main/z)/dt" in msg and "intermediate main/s = nan" in msg, msg
+    assert 0.99 < info.value.t < 1.6, info.value.t

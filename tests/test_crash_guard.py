@@ -90,3 +90,12 @@ def test_a_python_error_in_the_child_is_reported_by_the_parent(tmp_path):
     f.write_text(BASE.replace(' initial_value="0.3"', ""))
     with pytest.raises(CellMLError, match="analysis failed"):
         frontend.analyse_model(f)
+
+
+def test_a_flood_of_issues_is_cut_to_a_readable_message():
+    from myoforge.codegen.errors import Issue
+
+    issues = [Issue("error", f"Variable 'v{i}' has no units", "big.cellml", "c", f"v{i}", i) for i in range(10000)]
+    msg = str(CellMLError("big.cellml: the model is not valid CellML", issues))
+    assert len(msg.splitlines()) == 1 + CellMLError.SHOWN + 1
+    assert "... and 9975 more issues (all in .issues)" in msg and len(msg) < 10000

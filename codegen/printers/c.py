@@ -48,6 +48,12 @@ PREAMBLE = r"""
 
 #ifndef MF_HELPERS
 #define MF_HELPERS
+/* The debug evaluation (<prefix>_intermediates) runs only after a failure: compile it cheaply. */
+#if defined(__GNUC__) && !defined(__clang__)
+#define MF_RARELY_CALLED __attribute__((cold, optimize("O1")))
+#else
+#define MF_RARELY_CALLED
+#endif
 /* z/(exp(z)-1), continued by 1 at z = 0 (Hodgkin-Huxley / GHK singularities). */
 #pragma omp declare simd notinbranch
 static inline double mf_zexpm1(double z)
@@ -217,6 +223,7 @@ class KernelSource:
             f"void {p}_lu_factor_batch(int n, const double *restrict gamma, const double *restrict jv, double *restrict lu)",
             f"void {p}_lu_solve_batch(int n, const double *restrict lu, double *restrict x)",
             f"void {p}_time_breakpoints(const double *p, double *out)",
+            f"void {p}_intermediates({s}, double *out)",
         ]
 
     def header(self, banner: str) -> str:
@@ -266,6 +273,9 @@ class KernelSource:
         out += self._emit(sig[5], jv_b, True)
         out += self._emit_lu(sig[6], sig[7])
         out += self._emit_breakpoints(sig[8])
+        inter = [(f"out[{k}]", sym) for k, (sym, _) in enumerate(ir.assignments)]
+        out += ["/* every named intermediate, in dependency order: what a failure report looks through */",
+                "MF_RARELY_CALLED"] + self._emit(sig[9], inter, False)
         return "\n".join(out) + "\n"
 
     def _emit_lu(self, factor_sig, solve_sig):

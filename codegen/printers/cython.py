@@ -33,6 +33,7 @@ cdef extern from "{header}" nogil:
     void {p}_lu_factor_batch(int n, const double *gamma, const double *jv, double *lu)
     void {p}_lu_solve_batch(int n, const double *lu, double *x)
     void {p}_time_breakpoints(const double *p, double *out)
+    void {p}_intermediates(double t, const double *y, const double *p, const double *u, double *out)
     const int {p}_jac_indptr[]
     const int {p}_jac_indices[]
 
@@ -59,6 +60,7 @@ N_PERIODIC_BREAKPOINTS = len(PERIODIC_TIME_BREAKPOINTS)
 TIME_BREAKPOINT_OWNERS = tuple(METADATA["time_breakpoint_owners"])
 PERIODIC_BREAKPOINT_OWNERS = tuple(METADATA["periodic_breakpoint_owners"])
 UNRECOGNISED_TIME_SWITCHES = tuple(METADATA["unrecognised_time_switches"])
+INTERMEDIATE_NAMES = tuple(METADATA["intermediates"])
 N_STATES = {n_states}
 N_PARAMETERS = {n_params}
 N_INPUTS = {n_inputs}
@@ -267,6 +269,19 @@ def lu_solve_batch(const double[:, ::1] lu, double[:, ::1] x):
         {p}_lu_solve_batch(n, &lu[0, 0], &x[0, 0])
 
 
+def intermediates(double t, const double[::1] y, const double[::1] p, const double[::1] u):
+    """Every named intermediate (INTERMEDIATE_NAMES, dependency order) at one point: for failure reports."""
+    _check(y, N_STATES, "y")
+    _check(p, N_PARAMETERS, "p")
+    _check(u, N_INPUTS, "u")
+    out = _np.zeros(len(INTERMEDIATE_NAMES) + 1)
+    cdef double[::1] o = out
+    with nogil:
+        {p}_intermediates(t, &y[0] if {n_states} else NULL, &p[0] if {n_params} else NULL,
+                          &u[0] if {n_inputs} else NULL, &o[0])
+    return out[:len(INTERMEDIATE_NAMES)].copy()
+
+
 def time_breakpoints(const double[::1] p):
     """The model's own switch times at parameters ``p``: (finite times, (offset, period) rows).
 
@@ -317,6 +332,7 @@ def metadata(ir, generator: str) -> dict:
         "time_breakpoint_owners": list(ir.breakpoint_owners),
         "periodic_breakpoint_owners": list(ir.periodic_owners),
         "unrecognised_time_switches": list(ir.unrecognised_switches),
+        "intermediates": [sym.name for sym, _ in ir.assignments],
         "lu_order": list(ir.lu.order) if ir.lu is not None else [],
         "passes": list(ir.passes_run),
     }
