@@ -327,6 +327,41 @@ def run_guarded(work, path, what: str = "libcellml") -> None:
         "and please report the file to libcellml")
 
 
+MISSING_VALUES = ("refuse", "zero")
+
+
+def missing_value_names(exc: CellMLError) -> list[str]:
+    """``component/variable`` of every variable an under-constrained analysis says has no value."""
+    out = []
+    for i in exc.issues:
+        if "connected to nothing" in i.message:  # an import fragment's interface: not a value left out
+            continue
+        if i.component and i.variable and ("not initialised" in i.message or "is unknown" in i.message):
+            q = f"{i.component}/{i.variable}"
+            if q not in out:
+                out.append(q)
+    return out
+
+
+def zero_missing_values(path, strict: bool = False, values=None, values_source: str = "",
+                        rounds: int = 10) -> dict:
+    """Myokit's way with an under-constrained model, on request (``--missing-values zero``): every state
+    without an initial value and every constant without a value gets 0.  Returns the values to add
+    (``{component/variable: 0.0}``; empty if the model is complete); each one is then reported as a
+    warning by the parameter-file mechanism."""
+    found: dict = {}
+    for _ in range(rounds):
+        try:
+            analyse_model(path, [], strict, {**found, **(values or {})}, values_source)
+            return found
+        except CellMLError as exc:
+            names = [q for q in missing_value_names(exc) if q not in found and q not in (values or {})]
+            if not names:
+                return found  # another problem: the caller's own analysis reports it
+            found.update({q: 0.0 for q in names})
+    return found
+
+
 def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bool = False, values=None,
                   values_source: str = "") -> AnalysedModel:
     """Parse, validate and analyse; ``externals`` become analyser external variables.

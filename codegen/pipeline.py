@@ -112,21 +112,41 @@ def repairs_of(path, strict: bool = False, parameter_file=None) -> list:
     return read_model_text(path, strict)[1]
 
 
+def values_for(path, strict: bool = False, parameter_file=None, missing_values: str = "refuse"):
+    """(values by component/variable, where they come from): the parameter file's, and with
+    ``missing_values="zero"`` a 0 for every value the model lacks (the file's values win)."""
+    from .frontend import MISSING_VALUES, zero_missing_values
+
+    if missing_values not in MISSING_VALUES:
+        raise ValueError(f"missing_values must be one of {MISSING_VALUES}, got {missing_values!r}")
+    values = load_parameter_file(parameter_file)
+    source = str(parameter_file or "")
+    if missing_values == "zero":
+        zeros = zero_missing_values(path, strict, values, source)
+        if zeros:
+            values = {**zeros, **values}
+            source = f"{source} and --missing-values zero" if source else "--missing-values zero"
+    return values, source
+
+
 def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None = None,
-             passes=DEFAULT_PASSES, strict: bool = False, parameter_file=None) -> GeneratedSources:
+             passes=DEFAULT_PASSES, strict: bool = False, parameter_file=None,
+             missing_values: str = "refuse") -> GeneratedSources:
     """Run stages 1-4 on ``path`` and return the printed sources.
 
     ``strict`` turns the lenient repairs off (:mod:`.repair`); ``parameter_file``
-    (TOML) supplies values for variables the model leaves without one."""
+    (TOML) supplies values for variables the model leaves without one;
+    ``missing_values="zero"`` sets every value still missing to 0, with a warning
+    per variable (Myokit's behaviour; the default refuses such a model)."""
     from .lift import lift_model
     from .passes import run_passes
     from .printers import KernelSource, wrapper_source
 
     timings: dict = {}
     t0 = time.perf_counter()
-    values = load_parameter_file(parameter_file)
+    values, source = values_for(path, strict, parameter_file, missing_values)
     ir = lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs), strict=strict,
-                    values=values, values_source=str(parameter_file or ""))
+                    values=values, values_source=source)
     timings["parse+analyse+lift"] = time.perf_counter() - t0
     ir = run_passes(ir, tuple(passes), timings)
     mod = module_name or module_name_for(Path(path).stem)
@@ -150,10 +170,14 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     return src
 
 
-def options_of(inputs, parameters, outputs, passes, strict=False, parameter_file=None) -> dict:
-    return {"inputs": _as_list(inputs), "parameters": _as_list(parameters),
-            "outputs": _as_list(outputs), "passes": list(passes), "strict": bool(strict),
-            "values": sorted(load_parameter_file(parameter_file).items())}
+def options_of(inputs, parameters, outputs, passes, strict=False, parameter_file=None,
+               missing_values: str = "refuse") -> dict:
+    out = {"inputs": _as_list(inputs), "parameters": _as_list(parameters),
+           "outputs": _as_list(outputs), "passes": list(passes), "strict": bool(strict),
+           "values": sorted(load_parameter_file(parameter_file).items())}
+    if missing_values != "refuse":
+        out["missing_values"] = missing_values
+    return out
 
 
 def model_files(path) -> list[Path]:
@@ -164,7 +188,7 @@ def model_files(path) -> list[Path]:
 
 
 def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PASSES, strict: bool = False,
-                  parameter_file=None):
+                  parameter_file=None, missing_values: str = "refuse"):
     """Generate, compile (through the cache) and import the kernels of a CellML model.
 
     Returns the imported extension module (see :mod:`.printers.cython` for its
@@ -176,12 +200,13 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
     files = model_files(path)
     stem = module_name_for(path.stem)
     # the name is part of the key: equal files under two names are two entries, not one rebuilt on every call
-    key = build.cache_key(files, {**options_of(inputs, parameters, outputs, passes, strict, parameter_file),
-                                  "module": stem})
+    key = build.cache_key(files, {**options_of(inputs, parameters, outputs, passes, strict, parameter_file,
+                                               missing_values), "module": stem})
     module_name = f"{stem}_{key[:12]}"
 
     def write_sources(folder):
-        src = generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file)
+        src = generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file,
+                       missing_values)
         return src.write(folder)
 
     return build.build_cached(key, module_name, write_sources)

@@ -18,9 +18,9 @@ EXPECTED = {
     "degradation-of-gfp": ("rejected", ["imported file", "not found"], "imports absent"),
     "westermark-lansner": ("rejected", ["component 'interface', variable 'min_to_sec'", "fragment"],
                            "an import fragment: its interface variables are connected to nothing"),
-    "bertram-sherman": ("rejected", ["component 'membrane', variable 'V'", "--parameter-file"],
+    "bertram-sherman": ("missing_values", ["component 'membrane', variable 'V'", "--parameter-file"],
                         "initial values missing and IP3R equations that do not determine their variables"),
-    "herz-bonhoeffer": ("rejected", ["component 'vI', variable 'vI'", "--parameter-file"],
+    "herz-bonhoeffer": ("missing_values", ["component 'vI', variable 'vI'", "--parameter-file"],
                         "initial values and rate constants missing (a parameter file makes it run)"),
     "razumova-bukatina": ("simulation_failed", ["At t = 0.001", "first non-finite rate: d(equations/"],
                           "x_0 = 1e-16 in the exposure makes exp() overflow once the sarcomere-length ramp "

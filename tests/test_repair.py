@@ -317,3 +317,26 @@ def test_a_repeated_variable_mapping_is_dropped(tmp_path):
     assert len(notes) == 1 and f"{f}:" in notes[0], [str(w) for w in a.warnings]
     m = compiled(f)
     assert m.rhs(0.0, np.array([2.0]))[0] == pytest.approx(-0.25 * 3.0 * 2.0, rel=1e-14)
+
+
+def test_missing_values_are_refused_by_default_and_zero_on_request(tmp_path, capsys):
+    """A state without an initial value and a constant without a value: refused, naming both, by default;
+    --missing-values zero sets each to 0 with a warning per variable (Myokit's behaviour, knowingly)."""
+    from myoforge.cli import main
+    from myoforge.codegen import compile_model
+    from myoforge.codegen.pipeline import values_for
+
+    f = _decay(tmp_path, k_value="0.5")
+    text = f.read_text().replace(' initial_value="2"', "").replace(' initial_value="0.5"', "")
+    f.write_text(text)
+    with pytest.raises(CellMLError) as info:
+        compile_model(f)
+    assert "c/x" in str(info.value).replace("component 'c', variable 'x'", "c/x")
+    values, source = values_for(f, missing_values="zero")
+    assert values == {"c/x": 0.0, "c/k": 0.0} and source == "--missing-values zero"
+    m = compile_model(f, missing_values="zero")
+    assert list(m.initial_state()) == [0.0]
+    a = analyse_model(f, values=values, values_source=source)
+    notes = [str(w) for w in a.warnings if "--missing-values zero" in str(w)]
+    assert len(notes) == 2
+    assert main(["simulate-cell", str(f), "--duration", "1", "--missing-values", "zero"]) == 0

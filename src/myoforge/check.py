@@ -8,10 +8,14 @@ table: counts per outcome and the most common error messages.
 
 Outcomes, in pipeline order:
 
+``missing_values``
+    under-constrained only because values are missing (states without an
+    initial value, constants without a value): the row's ``missing`` lists
+    them; a parameter file or ``--missing-values zero`` makes it run.
 ``rejected``
     the model is not usable as it stands (not XML, invalid CellML, under- or
-    over-constrained, missing imports); the message names file, component
-    and variable.
+    over-constrained otherwise, missing imports); the message names file,
+    component and variable.
 ``unsupported``
     valid, but of a kind the generator does not handle.
 ``compile_error``
@@ -36,7 +40,8 @@ import time
 import traceback
 from pathlib import Path
 
-OUTCOMES = ("simulated", "simulation_failed", "rejected", "unsupported", "compile_error", "timeout", "crash")
+OUTCOMES = ("simulated", "simulation_failed", "missing_values", "rejected", "unsupported", "compile_error", "timeout",
+            "crash")
 
 
 def find_models(paths) -> list[Path]:
@@ -79,7 +84,13 @@ def check_one(path, duration: float = 1.0, strict: bool = False, parameter_file=
     except CompileError as exc:
         row["outcome"], row["message"] = "compile_error", str(exc)[:4000]
     except CellMLError as exc:
-        row["outcome"], row["message"] = "rejected", str(exc)
+        from myoforge.codegen.frontend import missing_value_names
+
+        missing = missing_value_names(exc) if "analysis failed (underconstrained)" in exc.summary else []
+        if missing:  # its own category: --missing-values zero or a parameter file makes it run
+            row["outcome"], row["message"], row["missing"] = "missing_values", str(exc), missing
+        else:
+            row["outcome"], row["message"] = "rejected", str(exc)
     except IntegrationError as exc:
         row["outcome"], row["message"] = "simulation_failed", str(exc)
     except Exception:  # noqa: BLE001 - the point of check is to report what is not our own error

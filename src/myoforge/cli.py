@@ -67,6 +67,9 @@ def _source(parser):
                         help="no lenient repairs: the file must be valid CellML as it stands")
     parser.add_argument("--parameter-file", default=None, metavar="TOML",
                         help='values by "component/variable" for variables without one, e.g. initial values')
+    parser.add_argument("--missing-values", choices=("refuse", "zero"), default="refuse",
+                        help="a model that leaves values out: refuse it, naming them (default), or set each to 0 "
+                             "with a warning per variable (what Myokit does)")
 
 
 def _roles(parser):
@@ -120,6 +123,7 @@ def _cmd_generate(args):
     from myoforge.codegen import generate
 
     src = generate(args.model, args.input, args.parameter, args.output, strict=args.strict,
+                   missing_values=args.missing_values,
                    parameter_file=args.parameter_file)
     names = src.write(args.o)
     for n in (names[0], names[0].replace(".c", ".h"), names[1]):
@@ -131,12 +135,13 @@ def _cmd_compile(args):
     from myoforge.codegen import compile_model
 
     mod = compile_model(args.model, args.input, args.parameter, args.output, strict=args.strict,
+                        missing_values=args.missing_values,
                         parameter_file=args.parameter_file)
     print(mod.__file__)
     return 0
 
 
-def _load_kernel(model: str, roles, strict=False, parameter_file=None):
+def _load_kernel(model: str, roles, strict=False, parameter_file=None, missing_values="refuse"):
     from myoforge.runtime import Kernel, bundled_names
 
     if model in bundled_names() or not (model.endswith(".cellml") or Path(model).exists()):
@@ -150,7 +155,8 @@ def _load_kernel(model: str, roles, strict=False, parameter_file=None):
         return Kernel(model)
     from myoforge.codegen import compile_model
 
-    return Kernel(compile_model(model, *roles, strict=strict, parameter_file=parameter_file))
+    return Kernel(compile_model(model, *roles, strict=strict, parameter_file=parameter_file,
+                                missing_values=missing_values))
 
 
 def _check_targets(args, save_suffixes):
@@ -178,7 +184,8 @@ def _cmd_simulate_cell(args):
     from myoforge.runtime import parse_protocol, simulate
 
     _check_targets(args, (".npz", ".csv"))
-    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file)
+    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file,
+                          args.missing_values)
     inputs = {}
     if args.protocol and args.protocol != "builtin":
         if not kernel.input_names:
@@ -204,7 +211,7 @@ def _cmd_simulate_fibre(args):
     from myoforge.runtime.fibre import simulate_fibre
 
     _check_targets(args, (".npz",))
-    kernel = _load_kernel(args.model, ((), (), ()), args.strict, args.parameter_file)
+    kernel = _load_kernel(args.model, ((), (), ()), args.strict, args.parameter_file, args.missing_values)
     stim = args.stimulus
     if stim not in ("end", "centre", "center"):
         if not stim.isdigit():
