@@ -48,6 +48,7 @@ DEFAULT_KERNEL_CFLAGS = (
     "-DMYOFORGE_SIMD_MATH",
 )
 DEFAULT_WRAPPER_CFLAGS = ("-O1",)
+COMPILE_TIMEOUT = float(os.environ.get("MYOFORGE_COMPILE_TIMEOUT", "600"))  # seconds per translation unit
 LIBS = ("-lmvec", "-lm")
 
 
@@ -141,14 +142,51 @@ def cache_key(files, options: dict) -> str:
     return h.hexdigest()
 
 
-def _run(cmd, cwd):
+@lru_cache(maxsize=None)
+def _prctl():
+    """libc's prctl, looked up in the parent (nothing may be imported between fork and exec), or None."""
     try:
-        proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+        import ctypes
+
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
+    except Exception:  # noqa: BLE001 - not Linux/glibc: the process-group kill below still applies
+        return None
+
+
+def _spawn(cmd, cwd, **kw):
+    """A compiler process in its own process group, so that it and its children (cc1) can be ended together;
+    on Linux it also gets SIGKILL if this process dies, even by kill -9 (PR_SET_PDEATHSIG)."""
+    prctl = _prctl()
+    pre = (lambda: prctl(1, 9)) if prctl is not None else None
+    try:
+        return subprocess.Popen(cmd, cwd=cwd, start_new_session=True, preexec_fn=pre, **kw)
     except FileNotFoundError as exc:
         raise CompileError(f"cannot run {cmd[0]}: {exc}", cmd) from None
+
+
+def _end(proc):
+    """Kill a compiler process group (driver and cc1) that is still running."""
+    import signal
+
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        proc.wait()
+
+
+def _run(cmd, cwd, timeout: float = 600):
+    proc = _spawn(cmd, cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        raise CompileError("compilation timed out", cmd) from None
-    return proc
+        _end(proc)
+        raise CompileError(f"compilation took more than {timeout:g} s and was stopped", cmd) from None
+    except BaseException:  # Ctrl-C, SIGTERM (as SystemExit): no compiler left behind
+        _end(proc)
+        raise
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
 
 
 def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx: str) -> Path:
@@ -162,15 +200,23 @@ def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx:
         raise CompileError("Cython failed on the generated wrapper", cython_cmd, proc.stdout + proc.stderr)
     objs = []
     jobs = []
-    for src, flags in ((kernel_c, kernel_cflags()), (f"{module_name}_wrap.c", DEFAULT_WRAPPER_CFLAGS)):
-        obj = Path(src).with_suffix(".o").name
-        cmd = [cc, "-c", "-fPIC", *flags, f"-I{py_include}", "-I.", src, "-o", obj]
-        jobs.append((cmd, subprocess.Popen(cmd, cwd=build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
-        objs.append(obj)
-    for cmd, p in jobs:
-        out, _ = p.communicate()
-        if p.returncode != 0:
-            raise CompileError("the C compiler failed on generated code", cmd, out)
+    try:
+        for src, flags in ((kernel_c, kernel_cflags()), (f"{module_name}_wrap.c", DEFAULT_WRAPPER_CFLAGS)):
+            obj = Path(src).with_suffix(".o").name
+            cmd = [cc, "-c", "-fPIC", *flags, f"-I{py_include}", "-I.", src, "-o", obj]
+            jobs.append((cmd, _spawn(cmd, build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
+            objs.append(obj)
+        for cmd, p in jobs:
+            try:
+                out, _ = p.communicate(timeout=COMPILE_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                raise CompileError(f"the C compiler took more than {COMPILE_TIMEOUT:g} s on generated code and was "
+                                   "stopped (MYOFORGE_COMPILE_TIMEOUT)", cmd) from None
+            if p.returncode != 0:
+                raise CompileError("the C compiler failed on generated code", cmd, out)
+    finally:  # an error, Ctrl-C or SIGTERM: the other compile is ended too, never left running
+        for _, p in jobs:
+            _end(p)
     target = f"{module_name}{suffix}"
     link = [cc, "-shared", *objs, "-o", target, *LIBS]
     proc = _run(link, build)

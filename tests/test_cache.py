@@ -177,3 +177,41 @@ def test_cache_info_and_clean(tmp_path, monkeypatch):
     assert len([n for n in left if not n.endswith(".lock")]) == 1 and "k.lock" not in left
     assert main(["cache", "clean", "--all"]) == 0
     assert not [p for p in tmp_path.iterdir()]
+
+
+def _processes_with(fragment: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if fragment in (d / "cmdline").read_bytes().decode(errors="replace"):
+                    out.append(int(d.name))
+            except OSError:
+                pass
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc").exists(), reason="needs /proc to look for compiler processes")
+def test_a_terminated_compile_leaves_no_compiler_running(tmp_path):
+    """SIGTERM to `myoforge compile` while gcc runs: the compiler processes (driver and cc1) end with it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    model = tmp_path / "br_term.cellml"
+    model.write_text((HERE / "models" / "beeler_reuter_1977.cellml").read_text())
+    env = {**os.environ, "MYOFORGE_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.Popen([sys.executable, "-m", "myoforge", "compile", str(model)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not [p for p in _processes_with("br_term_") if p != proc.pid] and time.time() - t0 < 240:
+        if proc.poll() is not None:
+            pytest.skip("the compile finished before a compiler process was seen")
+        time.sleep(0.02)
+    assert [p for p in _processes_with("br_term_") if p != proc.pid], "no compiler process was seen"
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(60)
+    time.sleep(0.5)
+    assert _processes_with("br_term_") == []
+    assert not list((tmp_path / "cache").glob("*.tmp-*")) or proc.returncode != 0

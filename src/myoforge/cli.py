@@ -439,6 +439,11 @@ def main(argv=None) -> int:
     from myoforge.runtime.errors import RuntimeErrorBase
 
     args = build_parser().parse_args(argv)
+    import signal
+
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        # kill (SIGTERM) unwinds like Ctrl-C: compilers and worker processes are ended, temporary files removed
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     try:
         return args.func(args)
     except (CodegenError, RuntimeErrorBase, ValueError, KeyError, OSError) as exc:
