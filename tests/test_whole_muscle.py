@@ -442,3 +442,19 @@ def test_rigid_attachments_transmit_the_fibre_sum():
         forces[att] = float(np.linalg.norm(wm.mechanics.reaction_force(sol.u, sol.p, wm.distal)))
     assert forces["aponeurosis_and_origins"] == pytest.approx(fibre_sum, rel=0.02)
     assert forces["ends"] < 0.1 * fibre_sum
+
+
+def test_a_compiled_models_maxima_are_computed_once_and_cached(tmp_path, monkeypatch):
+    """A kernel module that is not bundled: the 40 Hz maxima are computed on first use, written beside the
+    module in its cache entry, and read back after (no second simulation)."""
+    from conftest import SHORTEN, compiled
+
+    import myoforge.runtime.muscle.simulation as sim
+
+    m = compiled(SHORTEN, inputs=["wal_environment/I_HH"])
+    cached = Path(m.__file__).parent / "activation_maxima_40Hz.json"
+    cached.unlink(missing_ok=True)
+    first = activation_maxima(m)
+    assert cached.exists() and first == pytest.approx(activation_maxima("shorten_fast"), rel=1e-6)
+    monkeypatch.setattr(sim, "compute_activation_maxima", lambda model: pytest.fail("computed again"))
+    assert activation_maxima(m) == first

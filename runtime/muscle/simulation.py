@@ -64,14 +64,33 @@ def compute_activation_maxima(model: str, frequency: float = 40.0, duration: flo
     return {name: float(np.max(r[name])) for name in roles.recorded}
 
 
-def activation_maxima(model: str) -> dict:
-    """The stored 40 Hz maxima of a bundled model (``cellml_models/activation_maxima.json``, made by
-    ``cellml_models/make_activation_maxima.py``), else computed now."""
-    if MAXIMA_FILE.exists():
+def activation_maxima(model) -> dict:
+    """The 40 Hz maxima of a model's crossbridge states.
+
+    A bundled model's are stored with it (``cellml_models/activation_maxima.json``, made by
+    ``cellml_models/make_activation_maxima.py``).  Any other kernel module's are computed once and
+    cached beside the compiled module, in its cache entry (keyed by the model's content, so a
+    changed model gets new maxima; ``myoforge cache clean --all`` removes them)."""
+    from ..kernels import Kernel
+
+    if isinstance(model, str) and MAXIMA_FILE.exists():
         stored = json.loads(MAXIMA_FILE.read_text())
         if model in stored.get("models", {}):
             return stored["models"][model]
-    return compute_activation_maxima(model)
+    module = model.module if isinstance(model, Kernel) else model
+    path = getattr(module, "__file__", None)
+    cached = Path(path).parent / "activation_maxima_40Hz.json" if path and not isinstance(module, str) else None
+    if cached is not None and cached.exists():
+        return json.loads(cached.read_text())
+    maxima = compute_activation_maxima(model)
+    if cached is not None:
+        from ..io import atomic_write
+
+        try:
+            atomic_write(cached, lambda f: f.write(json.dumps(maxima)), text=True)
+        except OSError:
+            pass  # a read-only cache: computed again next time
+    return maxima
 
 
 # -- MURFs, continued interval by interval -------------------------------------------------------------
