@@ -4,12 +4,30 @@ from __future__ import annotations
 import csv
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 
+class _ByName:
+    """Columns by variable name, for results that have ``voi_name``, ``state_names``, ``output_names``,
+    ``input_names`` and arrays ``t``, ``states``, ``outputs``, ``inputs``."""
+
+    def names(self) -> list[str]:
+        return [self.voi_name, *self.state_names, *self.output_names, *self.input_names]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name in (self.voi_name, "t", "time"):
+            return self.t
+        for names, arr in ((self.state_names, self.states), (self.output_names, self.outputs),
+                           (self.input_names, self.inputs)):
+            if name in names:
+                return arr[:, names.index(name)]
+        raise KeyError(f"no variable '{name}' in this result; it has {', '.join(self.names())}")
+
+
 @dataclass
-class CellResult:
+class CellResult(_ByName):
     """Time, states, outputs and inputs of one cell simulation.
 
     ``result["wal_environment/vS"]`` gives a column by name (state, output,
@@ -25,19 +43,21 @@ class CellResult:
     parameters: np.ndarray
     stats: dict = field(default_factory=dict)
 
-    def names(self) -> list[str]:
-        k = self.kernel
-        return [k.voi_name, *k.state_names, *k.output_names, *k.input_names]
+    @property
+    def voi_name(self) -> str:
+        return self.kernel.voi_name
 
-    def __getitem__(self, name: str) -> np.ndarray:
-        k = self.kernel
-        if name in (k.voi_name, "t", "time"):
-            return self.t
-        for names, arr in ((k.state_names, self.states), (k.output_names, self.outputs),
-                           (k.input_names, self.inputs)):
-            if name in names:
-                return arr[:, names.index(name)]
-        raise KeyError(f"no variable '{name}' in this result; it has {', '.join(self.names())}")
+    @property
+    def state_names(self) -> tuple:
+        return self.kernel.state_names
+
+    @property
+    def output_names(self) -> tuple:
+        return self.kernel.output_names
+
+    @property
+    def input_names(self) -> tuple:
+        return self.kernel.input_names
 
     def units(self, name: str) -> str:
         return self.kernel.units[name]
@@ -92,7 +112,7 @@ class CellResult:
 
 
 @dataclass
-class SavedResult:
+class SavedResult(_ByName):
     """A cell result read back from ``CellResult.to_npz``: columns by name, units, stats (no kernel needed)."""
 
     model: str
@@ -108,18 +128,6 @@ class SavedResult:
     parameter_names: tuple
     unit_of: dict
     stats: dict
-
-    def names(self) -> list[str]:
-        return [self.voi_name, *self.state_names, *self.output_names, *self.input_names]
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        if name in (self.voi_name, "t", "time"):
-            return self.t
-        for names, arr in ((self.state_names, self.states), (self.output_names, self.outputs),
-                           (self.input_names, self.inputs)):
-            if name in names:
-                return arr[:, names.index(name)]
-        raise KeyError(f"no variable '{name}' in this result; it has {', '.join(self.names())}")
 
     def units(self, name: str) -> str:
         return self.unit_of[name]

@@ -54,6 +54,19 @@ class ConfigError(ValueError):
     pass
 
 
+def read_toml(path) -> tuple[str, dict]:
+    """(text, parsed tables) of a configuration file, or a ConfigError naming it."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        return text, _toml().loads(text)
+    except Exception as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
 def _toml():
     try:
         import tomllib
@@ -84,14 +97,7 @@ class MuscleConfig:
     @classmethod
     def from_toml(cls, path) -> "MuscleConfig":
         path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
-        try:
-            data = _toml().loads(text)
-        except Exception as exc:
-            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        _, data = read_toml(path)
         return cls.from_dict(data, source=str(path), base=path.parent)
 
     @classmethod

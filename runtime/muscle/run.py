@@ -61,7 +61,7 @@ import numpy as np
 
 from .activation import (ClosedLoopDrive, ConstantDrive, FiringTrains, Ramp, Recruitment, StepRamp, TableDrive,
                          TargetTable)
-from .config import ConfigError, MuscleConfig, _toml, build_muscle
+from .config import ConfigError, MuscleConfig, build_muscle, read_toml
 
 SIMULATION_TABLES = ("activation", "protocol", "mechanics", "murf")
 
@@ -302,14 +302,7 @@ class ParaViewSeries:
 def load_configuration(path):
     """(MuscleConfig, SimulationConfig, the text) from one TOML file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        data = _toml().loads(text)
-    except Exception as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    text, data = read_toml(path)
     structure = {k: v for k, v in data.items() if k not in SIMULATION_TABLES}
     return (MuscleConfig.from_dict(structure, source=str(path), base=path.parent),
             SimulationConfig.from_dict(data, source=str(path)), text)
