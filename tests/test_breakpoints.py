@@ -3,6 +3,7 @@
 The references here share nothing with myoforge's generator: the pass is checked against hand-derived
 switch times, and the HH axon's trace against the same equations written by hand in NumPy and
 integrated by SciPy's Radau between the known pulse edges."""
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +86,13 @@ def _hh_rates(tt, y, on):
 
 
 def _hh_reference(t_out, pulses, width=0.5):
-    """Radau 1e-10 between the known pulse edges: V at ``t_out``."""
+    """Radau 1e-10 between the known pulse edges: V at ``t_out`` (memoised: several tests share one)."""
+    return _hh_reference_cached(tuple(np.asarray(t_out, dtype=float)), tuple(pulses), width).copy()
+
+
+@functools.lru_cache(maxsize=None)
+def _hh_reference_cached(t_out, pulses, width):
+    t_out = np.asarray(t_out)
     edges = sorted({0.0, float(t_out[-1])} | {e for p in pulses for e in (p, p + width) if e < t_out[-1]})
     y = np.array([-65.0, 0.05293, 0.59612, 0.31768])
     V = np.empty(len(t_out))
