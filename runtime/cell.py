@@ -196,6 +196,8 @@ def simulate(
         _check_size(n_out * (kernel.n_states + len(kernel.output_names) + len(kernel.input_names) + 1) * 8,
                     f"{n_out} output times (duration / dt_out)", "dt_out (--dt-out)")
         t_eval = t0 + dt_out * np.arange(n_out)
+        if abs(t_eval[-1] - t_end) <= 1e-9 * dt_out:
+            t_eval[-1] = t_end  # n * dt_out may round past t_end (0.03 / 1e-5)
         if t_eval[-1] < t_end - 1e-12 * abs(t_end):
             t_eval = np.append(t_eval, t_end)
     t_eval = np.asarray(t_eval, dtype=float)
