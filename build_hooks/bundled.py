@@ -51,11 +51,13 @@ def generate_bundled(out_dir: Path) -> list[tuple[str, list[str]]]:
         folder = Path(out_dir) / name
         stamp = folder / "stamp.txt"
         src_file = ROOT / "cellml_models" / spec["file"]
-        key = codegen.build.cache_key([src_file], {k: spec.get(k, []) for k in ("inputs", "parameters", "outputs")})
+        key = codegen.build.cache_key([src_file], {k: spec.get(k, []) for k in ("inputs", "parameters", "outputs",
+                                                                                 "roles")})
         if not (stamp.exists() and stamp.read_text() == key):
             print(f"myoforge build hook: generating kernels for {name} from {spec['file']}", flush=True)
             src = codegen.generate(src_file, spec.get("inputs", []), spec.get("parameters", []),
-                                   spec.get("outputs", []), module_name=name)
+                                   spec.get("outputs", []), module_name=name,
+                                   roles=[("cellml_models/models.toml", spec.get("roles", {}))])
             src.write(folder)
             stamp.write_text(key)
         out.append((f"myoforge.models.{name}", [str(folder / f"{name}.pyx"), str(folder / f"{name}_kernel.c")]))

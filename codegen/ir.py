@@ -91,6 +91,9 @@ class ModelIR:
     cse: tuple[tuple[sp.Symbol, sp.Expr], ...] | None = None  # joint CSE replacements, if run
     passes_run: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()  # repairs and libcellml warnings, as text
+    roles: dict = field(default_factory=dict)  # role -> {name, kind, index, units, runtime_units, factor, source}
+    role_candidates: dict = field(default_factory=dict)  # role not given -> [(name, units)] that would convert
+    role_notes: tuple[str, ...] = ()  # file annotations that could not be used as roles, and why
 
     def replace(self, **changes) -> "ModelIR":
         return dataclasses.replace(self, **changes)

@@ -370,6 +370,7 @@ def lift_model(
     strict: bool = False,
     values=None,
     values_source: str = "",
+    roles=None,
 ) -> ModelIR:
     """Analyse ``path`` and build the IR with the given roles.
 
@@ -383,7 +384,10 @@ def lift_model(
     equation, which leaves the model under-constrained) is it analysed again
     with the inputs declared as libcellml external variables.  ``strict`` and
     ``values`` are passed to :func:`.frontend.analyse_model`.
-    """
+
+    ``roles`` (a dict or ``[(source, dict), ...]``, see :mod:`.roles`) name the
+    variables the tissue runtimes couple to; a stimulus role becomes an input
+    and a capacitance role a parameter if they are not already."""
     opts = {"strict": strict, "values": values, "values_source": values_source}
     try:
         analysed = analyse_model(path, [], **opts)
@@ -395,6 +399,27 @@ def lift_model(
         externalised = True
     file = str(analysed.path)
     voi, states, constants, assignments, rates, meta = _lift_equations(analysed)
+    from .frontend import read_model_text
+    from .roles import resolve
+
+    resolved, role_notes = resolve(analysed, roles, read_model_text(path, strict)[0])
+    inputs, parameters = list(inputs), list(parameters)
+    given = {"input": {_canonical(analysed, q) for q in inputs},
+             "parameter": {_canonical(analysed, q) for q in parameters}}
+    for role, r in list(resolved.items()):
+        problem = _role_problem(role, _canonical(analysed, r.name), meta, voi, given, assignments, states, constants)
+        if problem is None:
+            continue
+        message = f"role {role} (from {r.source}) is {r.name}, {problem}"
+        if r.source.startswith("oxmeta:"):  # a file's annotation that does not fit is ignored, and said so
+            role_notes.append(message + "; the annotation is ignored")
+            del resolved[role]
+        else:
+            raise CellMLError(f"{file}: {message}")
+    for role, listed, kind in (("stimulus", inputs, "input"), ("capacitance", parameters, "parameter")):
+        r = resolved.get(role)
+        if r is not None and _canonical(analysed, r.name) not in given[kind]:
+            listed.append(r.name)
 
     input_vars, defaults = [], []
     for q in inputs:
@@ -442,6 +467,8 @@ def lift_model(
     undefined = [meta[s].qname for s, v in constants.items() if v is None]
     if undefined:
         raise CellMLError(f"{file}: constants without a value: {', '.join(undefined)}")
+    role_table, role_candidates = _role_table(analysed, resolved, meta, voi, states, param_vars, input_vars,
+                                              constants, assignments)
 
     return ModelIR(
         name=name or analysed.model.name(),
@@ -458,7 +485,80 @@ def lift_model(
         input_defaults=tuple(defaults),
         passes_run=("lift",),
         warnings=tuple(str(w) for w in analysed.warnings),
+        roles=role_table,
+        role_candidates=role_candidates,
+        role_notes=tuple(role_notes),
     )
+
+
+def _state_free(assignments, states) -> set:
+    """The algebraic symbols whose definitions, followed back, reach no state (assignments in order)."""
+    tainted = {v.symbol for v in states}
+    free = set()
+    for sym, expr in assignments:
+        if expr.free_symbols & tainted:
+            tainted.add(sym)
+        else:
+            free.add(sym)
+    return free
+
+
+def _role_problem(role, sym, meta, voi, given, assignments, states, constants):
+    """Why variable ``sym`` cannot play ``role`` (None: it can)."""
+    from .roles import ROLE_KINDS
+
+    var = meta[sym]
+    want = ROLE_KINDS[role].kind
+    if want == "voi":
+        return None if sym == voi.symbol else f"a {var.role} variable; it must be the variable of integration"
+    if want == "state":
+        return None if var.role == "state" else f"a {var.role} variable; it must be a state"
+    if want == "parameter":
+        return None if var.role == "constant" or sym in given["parameter"] else \
+            f"a {var.role} variable; it must be a constant"
+    # input: a constant, or an algebraic variable defined by time alone (its equation is the default)
+    if sym in given["input"] or var.role == "constant":
+        return None
+    if var.role == "algebraic" and _time_only_definition(assignments, sym, states, constants) is not None:
+        return None
+    return f"a {var.role} variable that depends on the state; a stimulus must be a constant or a function of time"
+
+
+def _role_table(analysed, resolved, meta, voi, states, params, inputs, constants, assignments):
+    """The IR's roles {role: {...}} (names as the IR knows them, kind, index, units, factor, source) and,
+    for each role not given, the candidates [(name, units)] whose units convert."""
+    from .roles import ROLE_KINDS, candidates, conversion
+
+    file = str(analysed.path)
+    lists = {"state": states, "parameter": params, "input": inputs, "voi": [voi]}
+    table = {}
+    for role, r in resolved.items():
+        want = ROLE_KINDS[role].kind
+        var = meta[_canonical(analysed, r.name)]
+        names = [v.qname for v in lists[want]]
+        if var.qname not in names:
+            raise CellMLError(f"{file}: role {role} (from {r.source}) is {r.name}, a {var.role} variable; "
+                              f"it must be {'the variable of integration' if want == 'voi' else 'a ' + want}")
+        # the IR's symbol is the analyser's variable of the equivalence set: its units, not the given one's
+        canonical = find_variable(analysed.model, var.qname, file)
+        rt, factor = conversion(analysed.model, canonical, role)
+        if rt is None and ROLE_KINDS[role].required_units:
+            raise CellMLError(f"{file}: role {role} (from {r.source}) is {r.name}, stored as {var.qname} in "
+                              f"'{var.units}', which does not convert to {' or '.join(ROLE_KINDS[role].units)}")
+        table[role] = {"name": var.qname, "given": r.name, "kind": want, "units": var.units,
+                       "runtime_units": rt, "factor": factor, "source": r.source}
+    if "time" not in table and voi.qname != "/t":
+        var = find_variable(analysed.model, voi.qname, file)
+        rt, factor = conversion(analysed.model, var, "time")
+        if rt is not None:
+            table["time"] = {"name": voi.qname, "given": voi.qname, "kind": "voi", "units": voi.units,
+                             "runtime_units": rt, "factor": factor, "source": "the variable of integration"}
+    pools = {"voltage": [v.qname for v in states],
+             "stimulus": [v.qname for v in inputs] + [meta[s].qname for s, _ in assignments
+                                                      if s in _state_free(assignments, states)],
+             "capacitance": [v.qname for v in params] + [meta[s].qname for s in constants]}
+    missing = {role: candidates(analysed, role, pool)[:20] for role, pool in pools.items() if role not in table}
+    return table, missing
 
 
 def _canonical(analysed: AnalysedModel, qname: str) -> sp.Symbol:

@@ -82,25 +82,53 @@ def load_parameter_file(parameter_file) -> dict:
     """
     if parameter_file is None:
         return {}
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        import tomli as tomllib
     path = Path(parameter_file)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise CellMLError(f"cannot read the parameter file {path}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CellMLError(f"{path}: not valid TOML: {exc}") from None
+    data = _parameter_toml(path)
     table = data.get("values", data) if isinstance(data.get("values"), dict) else data
     out = {}
     for key, value in table.items():
+        if key in ("roles", "values") and isinstance(value, dict):
+            continue  # the [roles] table (load_parameter_roles)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise CellMLError(f"{path}: '{key}' must be a number, got {value!r}")
         if value != value or value in (float("inf"), float("-inf")):
             raise CellMLError(f"{path}: '{key}' must be a finite number, got {value!r}")
         out[str(key)] = float(value)
+    return out
+
+
+def _parameter_toml(path: Path) -> dict:
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    try:
+        return tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise CellMLError(f"cannot read the parameter file {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CellMLError(f"{path}: not valid TOML: {exc}") from None
+
+
+def load_parameter_roles(parameter_file) -> dict:
+    """The ``[roles]`` table of a TOML parameter file (``voltage = "membrane/V"``, see :mod:`.roles`)."""
+    if parameter_file is None:
+        return {}
+    data = _parameter_toml(Path(parameter_file))
+    roles = data.get("roles", {})
+    if not isinstance(roles, dict):
+        raise CellMLError(f"{parameter_file}: [roles] must be a table of role = \"component/variable\"")
+    return roles
+
+
+def role_sources(roles=None, parameter_file=None) -> list:
+    """[(source, {role: name})] in precedence order: the caller's, then the parameter file's [roles]."""
+    from .roles import normalise_sources
+
+    out = normalise_sources(roles)
+    file_roles = load_parameter_roles(parameter_file)
+    if file_roles:
+        out += normalise_sources([(f"{parameter_file} [roles]", file_roles)])
     return out
 
 
@@ -131,13 +159,16 @@ def values_for(path, strict: bool = False, parameter_file=None, missing_values: 
 
 def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None = None,
              passes=DEFAULT_PASSES, strict: bool = False, parameter_file=None,
-             missing_values: str = "refuse") -> GeneratedSources:
+             missing_values: str = "refuse", roles=None) -> GeneratedSources:
     """Run stages 1-4 on ``path`` and return the printed sources.
 
     ``strict`` turns the lenient repairs off (:mod:`.repair`); ``parameter_file``
     (TOML) supplies values for variables the model leaves without one;
     ``missing_values="zero"`` sets every value still missing to 0, with a warning
-    per variable (Myokit's behaviour; the default refuses such a model)."""
+    per variable (Myokit's behaviour; the default refuses such a model); ``roles``
+    ({role: "component/variable"} or [(source, {...})]) name the variables the
+    fibre and the muscle couple to (:mod:`.roles`), before the parameter file's
+    ``[roles]`` table and the file's oxmeta annotations."""
     from .lift import lift_model
     from .passes import run_passes
     from .printers import KernelSource, wrapper_source
@@ -146,7 +177,7 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     t0 = time.perf_counter()
     values, source = values_for(path, strict, parameter_file, missing_values)
     ir = lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs), strict=strict,
-                    values=values, values_source=source)
+                    values=values, values_source=source, roles=role_sources(roles, parameter_file))
     timings["parse+analyse+lift"] = time.perf_counter() - t0
     ir = run_passes(ir, tuple(passes), timings)
     mod = module_name or module_name_for(Path(path).stem)
@@ -171,10 +202,13 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
 
 
 def options_of(inputs, parameters, outputs, passes, strict=False, parameter_file=None,
-               missing_values: str = "refuse") -> dict:
+               missing_values: str = "refuse", roles=None) -> dict:
     out = {"inputs": _as_list(inputs), "parameters": _as_list(parameters),
            "outputs": _as_list(outputs), "passes": list(passes), "strict": bool(strict),
            "values": sorted(load_parameter_file(parameter_file).items())}
+    sources = role_sources(roles, parameter_file)
+    if sources:
+        out["roles"] = [[src, sorted(table.items())] for src, table in sources]
     if missing_values != "refuse":
         out["missing_values"] = missing_values
     return out
@@ -188,7 +222,7 @@ def model_files(path) -> list[Path]:
 
 
 def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PASSES, strict: bool = False,
-                  parameter_file=None, missing_values: str = "refuse"):
+                  parameter_file=None, missing_values: str = "refuse", roles=None):
     """Generate, compile (through the cache) and import the kernels of a CellML model.
 
     Returns the imported extension module (see :mod:`.printers.cython` for its
@@ -201,18 +235,18 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
     stem = module_name_for(path.stem)
     # the name is part of the key: equal files under two names are two entries, not one rebuilt on every call
     key = build.cache_key(files, {**options_of(inputs, parameters, outputs, passes, strict, parameter_file,
-                                               missing_values), "module": stem})
+                                               missing_values, roles), "module": stem})
     module_name = f"{stem}_{key[:12]}"
 
     def write_sources(folder):
         src = generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file,
-                       missing_values)
+                       missing_values, roles)
         return src.write(folder)
 
     return build.build_cached(key, module_name, write_sources)
 
 
-def describe(path, strict: bool = False, parameter_file=None) -> dict:
+def describe(path, strict: bool = False, parameter_file=None, roles=None) -> dict:
     """What ``myoforge info`` prints: type, states, constants, candidate inputs, issues."""
     from .frontend import analyse_model
     from .lift import _lift_equations
@@ -232,8 +266,23 @@ def describe(path, strict: bool = False, parameter_file=None) -> dict:
         reach[sym] = fs
         if t in fs and not (fs & state_syms):
             time_only.append(meta[sym].qname)
+    from .frontend import read_model_text
+    from .roles import candidates, resolve
+
+    found, notes = resolve(analysed, role_sources(roles, parameter_file), read_model_text(path, strict)[0])
+    pools = {"voltage": [s.qname for s in states], "stimulus": time_only + [meta[s].qname for s in constants],
+             "capacitance": [meta[s].qname for s in constants]}
+    roles = {}
+    for role in ("voltage", "stimulus", "capacitance", "crossbridge_a1", "crossbridge_a2"):
+        if role in found:
+            r = found[role]
+            roles[role] = {"name": r.name, "units": r.units, "source": r.source}
+        elif role in pools:
+            roles[role] = {"candidates": candidates(analysed, role, pools[role])}
     return {
         "name": analysed.model.name(),
+        "roles": roles,
+        "role_notes": notes,
         "file": str(analysed.path),
         "cellml_version": analysed.cellml_version,
         "type": analysed.type,

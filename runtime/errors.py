@@ -39,3 +39,27 @@ class IntegrationError(RuntimeErrorBase):
             lines.append("  last state:")
             lines += [f"    {k} = {v:.10g}" for k, v in self.state.items()]
         super().__init__("\n".join(lines))
+
+
+class ModelRoleError(RuntimeErrorBase, ValueError):
+    """A simulation needs a model role (membrane potential, stimulus, ...) the kernel module does not declare.
+
+    Roles are declared when the kernels are generated: ``--role voltage=comp/var`` on the command
+    line, ``roles={"voltage": "comp/var"}`` in :func:`myoforge.codegen.compile_model`, a ``[roles]``
+    table in the parameter file, or the file's own oxmeta annotations.  Nothing is guessed from names.
+    """
+
+    def __init__(self, model: str, role: str, candidates=None, needed_for: str = "", notes=()):
+        self.model, self.role, self.candidates = model, role, list(candidates or [])
+        why = f" (needed for {needed_for})" if needed_for else ""
+        lines = [f"{model}: the kernel module declares no '{role}' role{why}; declare it when generating: "
+                 f"--role {role}=component/variable, roles={{'{role}': ...}} in compile_model, or a [roles] "
+                 "table in the parameter file"]
+        if self.candidates:
+            shown = ", ".join(f"{n} [{u}]" for n, u in self.candidates[:12])
+            more = f" and {len(self.candidates) - 12} more" if len(self.candidates) > 12 else ""
+            lines.append(f"  candidates (units that convert): {shown}{more}")
+        elif candidates is not None:
+            lines.append("  no variable of the model has units that convert for this role")
+        lines += [f"  note: {n}" for n in notes]
+        super().__init__("\n".join(lines))

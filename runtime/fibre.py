@@ -72,39 +72,48 @@ COUPLINGS = ("lagged", "implicit")
 REACTIONS = ("sdirk2", "backward_euler", "heun", "lsoda")
 SOLVERS = ("lapack", "banded")
 
-# Names of the membrane potential, stimulus input and capacitance in bundled models.
-_CELL_ROLES = {
-    "shorten_fast": ("wal_environment/vS", "wal_environment/I_HH", "wal_environment/C_m", ("razumova/A_1", "razumova/A_2")),
-    "shorten_slow": ("wal_environment/vS", "wal_environment/I_HH", "wal_environment/C_m", ("razumova/A_1", "razumova/A_2")),
-}
-
-
 @dataclass
 class CellRoles:
-    """Which variables of a cell model the fibre couples to."""
+    """Which variables of a cell model the fibre couples to, and how their units convert.
 
-    voltage: str            # state: membrane potential [mV]
-    stimulus: str           # input: stimulus current density [uA/cm^2], positive depolarises
-    capacitance: str | None  # parameter: C_m [uF/cm^2]; None -> ``capacitance_value``
-    recorded: tuple = ()    # states recorded every ``dt_murf`` (e.g. A_1, A_2)
-    capacitance_value: float = 1.0
+    Made from the roles the generated module declares (:meth:`for_kernel`; see
+    :mod:`myoforge.codegen.roles`): each ``*_factor`` takes a model value to
+    the fibre's units (runtime = factor * model): mV, ms, uA/cm^2 (or A/F for a
+    stimulus per capacitance), uF/cm^2.  Built by hand, the names are checked
+    against the module's roles and take their factors from there; names the
+    module does not declare are refused unless ``check_units=False`` (then they
+    are taken as already in the fibre's units)."""
+
+    voltage: str            # state: membrane potential
+    stimulus: str           # input: stimulus current (density, or per capacitance)
+    capacitance: str | None = None  # parameter: specific membrane capacitance
+    recorded: tuple = ()    # states recorded every ``dt_murf`` (A_1, A_2: the crossbridge roles)
+    capacitance_value: float | None = None  # uF/cm^2, where the model gives no per-area capacitance
+    voltage_factor: float = 1.0
+    stimulus_factor: float = 1.0
+    stimulus_per_capacitance: bool = False  # the stimulus is in A/F (current per capacitance)
+    capacitance_factor: float = 1.0
+    time_factor: float = 1.0
+    sources: dict = field(default_factory=dict)  # role -> where it was declared
 
     @classmethod
-    def for_kernel(cls, kernel: Kernel) -> "CellRoles":
-        roles = _CELL_ROLES.get(kernel.name) or _CELL_ROLES.get(getattr(kernel.module, "__name__", "").rsplit(".", 1)[-1])
-        if roles is None:
-            v = [n for n in kernel.state_names if n.endswith("/vS") or n.endswith("/V")]
-            s = [n for n in kernel.input_names]
-            if len(v) != 1 or len(s) != 1:
-                raise ValueError(
-                    f"{kernel.name}: cannot tell which state is the membrane potential and which input the "
-                    f"stimulus; pass roles=CellRoles(voltage=..., stimulus=..., capacitance=...) "
-                    f"(states: {', '.join(kernel.state_names[:8])}...; inputs: {', '.join(kernel.input_names) or 'none'})")
-            cm = [n for n in kernel.parameter_names if n.rsplit("/", 1)[-1] in ("C_m", "Cm")]
-            roles = (v[0], s[0], cm[0] if cm else None, tuple(n for n in kernel.state_names if n.rsplit("/", 1)[-1] in ("A_1", "A_2")))
-        return cls(*roles)
+    def for_kernel(cls, kernel: Kernel, capacitance_value: float | None = None) -> "CellRoles":
+        """The fibre's roles from the module's ROLES (a :class:`ModelRoleError` lists candidates if absent)."""
+        v = kernel.role("voltage", "the fibre")
+        s = kernel.role("stimulus", "the fibre")
+        t = kernel.role("time", "the fibre")
+        c = kernel.roles.get("capacitance")
+        recorded = tuple(kernel.roles[r]["name"] for r in ("crossbridge_a1", "crossbridge_a2") if r in kernel.roles)
+        return cls(voltage=v["name"], stimulus=s["name"], capacitance=c["name"] if c else None, recorded=recorded,
+                   capacitance_value=capacitance_value, voltage_factor=v["factor"], stimulus_factor=s["factor"],
+                   stimulus_per_capacitance=s["runtime_units"] == "A/F",
+                   capacitance_factor=c["factor"] if c else 1.0, time_factor=t["factor"],
+                   sources={r: kernel.roles[r]["source"] for r in kernel.roles})
 
-    def check(self, kernel: Kernel, units: bool = True):
+    def check(self, kernel: Kernel, units: bool = True) -> "CellRoles":
+        """Check the names against the kernel; returns the roles with the module's conversion factors."""
+        import dataclasses
+
         kernel.state_index(self.voltage)
         kernel.input_index(self.stimulus)
         if self.capacitance is not None:
@@ -112,15 +121,50 @@ class CellRoles:
         for n in self.recorded:
             kernel.state_index(n)
         if not units:
-            return
-        expected = {self.voltage: "millivolt", self.stimulus: "microA_per_cm2", kernel.voi_name: "millisecond"}
-        if self.capacitance is not None:
-            expected[self.capacitance] = "microF_per_cm2"
-        wrong = [f"{n} is in {kernel.units.get(n)!r}, expected {u!r}" for n, u in expected.items()
-                 if kernel.units.get(n) != u]
-        if wrong:
-            raise ValueError(f"{kernel.name}: the fibre's unit conversions assume mV, ms, uA/cm^2 and uF/cm^2: "
-                             + "; ".join(wrong) + " (check_units=False if they are these units under other names)")
+            return self
+        changes, unknown = {}, []
+        for role, name, factor_field in (("voltage", self.voltage, "voltage_factor"),
+                                         ("stimulus", self.stimulus, "stimulus_factor"),
+                                         ("capacitance", self.capacitance, "capacitance_factor"),
+                                         ("time", kernel.voi_name, "time_factor")):
+            if name is None:
+                continue
+            entry = kernel.roles.get(role)
+            if entry is None or entry["name"] != name:
+                unknown.append(f"{name} is in {kernel.units.get(name)!r}")
+                continue
+            changes[factor_field] = entry["factor"]
+            if role == "stimulus":
+                changes["stimulus_per_capacitance"] = entry["runtime_units"] == "A/F"
+        if unknown:
+            raise ValueError(
+                f"{kernel.name}: the module declares no role for " + "; ".join(unknown) + ", so the fibre cannot "
+                "convert its units (mV, ms, uA/cm^2, uF/cm^2); declare the roles when generating (--role, roles=) "
+                "or pass check_units=False to take them as already in these units")
+        return dataclasses.replace(self, **changes)
+
+
+def stimulus_gain(kernel: Kernel, roles: CellRoles, p, y=None) -> float:
+    """d(dV/dt)/d(stimulus) of the cell model at state ``y`` (default: the initial state), in model units.
+
+    Measured from the compiled right-hand side (the stimulus enters dV/dt linearly in every
+    membrane model); its sign says whether a positive stimulus depolarises, its size is 1/C_m."""
+    y = kernel.initial_state() if y is None else np.asarray(y, float)
+    iv, iu = kernel.state_index(roles.voltage), kernel.input_index(roles.stimulus)
+    u = np.zeros(kernel.module.N_INPUTS)
+    f0 = kernel.module.rhs(0.0, y, p, u)[iv]
+    u[iu] = 1.0
+    f1 = kernel.module.rhs(0.0, y, p, u)[iv]
+    u[iu] = 2.0
+    f2 = kernel.module.rhs(0.0, y, p, u)[iv]
+    g = f1 - f0
+    if not (np.isfinite(g) and g != 0.0):
+        raise ValueError(f"{kernel.name}: the stimulus {roles.stimulus} does not change d{roles.voltage}/dt "
+                         "(check the voltage and stimulus roles)")
+    if abs((f2 - f0) - 2 * g) > 1e-6 * abs(g) + 1e-12 * abs(f0):
+        raise ValueError(f"{kernel.name}: d{roles.voltage}/dt is not linear in the stimulus {roles.stimulus}; "
+                         "the fibre injects the stimulus as a membrane current")
+    return float(g)
 
 
 @dataclass
@@ -317,17 +361,13 @@ class Fibre:
             raise ValueError("dt must be positive and reaction_substeps >= 1")
         self.dt, self.splitting, self.theta, self.coupling = dt, splitting, theta, coupling
         self.reaction, self.reaction_substeps, self.solver = reaction, reaction_substeps, solver
-        self.roles = roles or CellRoles.for_kernel(self.kernel)
-        self.roles.check(self.kernel, check_units)
+        self.roles = (roles or CellRoles.for_kernel(self.kernel)).check(self.kernel, check_units)
         k = self.kernel
         self.n = self.params.n_nodes()
         self.x = np.linspace(0.0, self.params.length, self.n)
         p = k.parameters(cell_parameters) if not isinstance(cell_parameters, np.ndarray) else cell_parameters.copy()
         self.cell_parameters = p
-        if self.roles.capacitance is not None:
-            C_m = float(p[k.parameter_index(self.roles.capacitance)])
-        else:
-            C_m = self.roles.capacitance_value
+        C_m, self._stim_scale = self._coupling(p)
         self.Cm = C_m / UF_PER_CM2_PER_UF_PER_MM2  # uF/mm^2
         pr = self.params
         h = pr.dx
@@ -345,6 +385,39 @@ class Fibre:
         self.iv = k.state_index(self.roles.voltage)
         self.iu = k.input_index(self.roles.stimulus)
         self.stim_node = pr.stimulus_index()
+
+    def _coupling(self, p) -> tuple[float, float]:
+        """(C_m [uF/cm^2], model stimulus per uA/cm^2 injected) from the roles and the model's own dV/dt.
+
+        A stimulus current density I enters dV/dt as g I with g = 1/C_m (in model units): so C_m is
+        the model's own, whatever the capacitance role says, and a capacitance role that disagrees is an
+        error.  A stimulus per capacitance (A/F) must enter with gain 1; C_m then comes from the
+        capacitance role or ``capacitance_value``.  A negative g (dV/dt = -(I_ion + I_stim)/C_m) flips
+        the stimulus sign, so a positive fibre stimulus always depolarises."""
+        r, k = self.roles, self.kernel
+        g = stimulus_gain(k, r, p)
+        fV, ft, fs = r.voltage_factor, r.time_factor, r.stimulus_factor
+        C_role = None
+        if r.capacitance is not None:
+            C_role = r.capacitance_factor * float(p[k.parameter_index(r.capacitance)])
+        if not r.stimulus_per_capacitance:
+            C_m = fs * ft / (fV * abs(g))
+            if C_role is not None and abs(C_role - C_m) > 1e-6 * C_m:
+                raise ValueError(
+                    f"{k.name}: the stimulus {r.stimulus} enters d{r.voltage}/dt as over a capacitance of "
+                    f"{C_m:.6g} uF/cm^2, but the capacitance role {r.capacitance} is {C_role:.6g} uF/cm^2 "
+                    "(check the roles and their units)")
+            return C_m, np.sign(g) / fs
+        gain = fV * abs(g) / (ft * fs)  # mV/ms per A/F: 1 if the stimulus is a current per capacitance
+        if abs(gain - 1.0) > 1e-6:
+            raise ValueError(f"{k.name}: the stimulus {r.stimulus} (a current per capacitance) changes "
+                             f"d{r.voltage}/dt by {gain:.6g} mV/ms per A/F, not 1 (check the roles)")
+        C_m = C_role if C_role is not None else r.capacitance_value
+        if C_m is None:
+            raise ValueError(f"{k.name}: the stimulus {r.stimulus} is a current per capacitance and the model "
+                             "declares no specific capacitance; give capacitance_value [uF/cm^2] "
+                             "(CellRoles.for_kernel(kernel, capacitance_value=1.0))")
+        return C_m, np.sign(g) / (C_m * fs)
 
     # -- linear algebra -----------------------------------------------------
     def _factorise(self):
@@ -398,6 +471,7 @@ class Fibre:
         fail = stepper.advance(t, h, Y, P, U, nsub=self.reaction_substeps)
         if fail is not None:
             t_fail, cell = fail
+            t_fail *= self.roles.time_factor  # model time -> ms
             raise IntegrationError(
                 f"{self.kernel.name}: the {self.reaction} reaction step failed at t = {t_fail:.6g} ms, node {cell} "
                 f"(x = {self.x[cell] if 0 <= cell < self.n else float('nan'):.4g} mm); try a smaller dt or more "
@@ -416,7 +490,8 @@ class Fibre:
                                Dfun=lambda yy, tt: mod.jacobian(tt, yy, p, u), rtol=rtol, atol=atol,
                                full_output=True, mxstep=100000)
             if info["message"] != "Integration successful." or not np.all(np.isfinite(sol[-1])):
-                raise IntegrationError(f"{self.kernel.name}: LSODA failed at node {c}, t = {t} ms: {info['message']}")
+                raise IntegrationError(f"{self.kernel.name}: LSODA failed at node {c}, t = "
+                                       f"{t * self.roles.time_factor:g} ms: {info['message']}")
             Y[:, c] = sol[-1]
 
     # -- driver -------------------------------------------------------------
@@ -458,10 +533,12 @@ class Fibre:
         Y = np.ascontiguousarray(np.broadcast_to(y_start.T, (n, ns)).T, dtype=float).copy()
         P = np.ascontiguousarray(np.repeat(self.cell_parameters[:, None], n, axis=1))
         U = np.zeros((k.module.N_INPUTS, n))
-        I_s = UA_PER_CM2_PER_UA_PER_MM2 * pr.stimulus_current / pr.Am  # uA/cm^2 at the stimulated node
+        # uA/cm^2 at the stimulated node, as the model's stimulus input (units and sign converted)
+        I_s = self._stim_scale * UA_PER_CM2_PER_UA_PER_MM2 * pr.stimulus_current / pr.Am
+        fV, ft = self.roles.voltage_factor, self.roles.time_factor  # model -> mV, ms
         stepper = self._make_stepper()
 
-        V = Y[self.iv].copy()
+        V = fV * Y[self.iv]
         phi = self.extracellular_solve(V)
         rec_t, rec_V, rec_phi = [0.0], [V.copy()], [phi.copy()]
         murf_idx = [k.state_index(s) for s in self.roles.recorded]
@@ -491,7 +568,7 @@ class Fibre:
 
         strang = self.splitting == "strang"
         half_done = False  # Strang: this step's leading half-reaction was merged into the last step's trailing one
-        V_old = Y[self.iv].copy()
+        V_old = fV * Y[self.iv]
         for step in range(n_steps):
             t = step * dt
             end = step + 1
@@ -499,19 +576,19 @@ class Fibre:
             c0 = clock()
             if not strang:
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * dt) else 0.0
-                self._react(stepper, t, dt, Y, P, U)
+                self._react(stepper, t / ft, dt / ft, Y, P, U)
             elif not half_done:
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.25 * dt) else 0.0
-                self._react(stepper, t, 0.5 * dt, Y, P, U)
+                self._react(stepper, t / ft, 0.5 * dt / ft, Y, P, U)
             c1 = clock()
             timing["reaction"] += c1 - c0
             smooth = self.theta < 1.0 and any(stim_on(t + f * dt) for f in (0.5, -0.5, -1.5, -2.5))
-            Y[self.iv] = self.diffusion_step(Y[self.iv], phi, implicit_euler=smooth)
+            Y[self.iv] = self.diffusion_step(fV * Y[self.iv], phi, implicit_euler=smooth) / fV
             c2 = clock()
             timing["diffusion"] += c2 - c1
             # the sample for activation times: after the diffusion (Godunov: the end of the step;
             # Strang: half a reaction step short of it, i.e. at about t + dt/2 for the reaction)
-            Vd = Y[self.iv].copy()
+            Vd = fV * Y[self.iv]
             phi = self.extracellular_solve(Vd)
             timing["extracellular"] += clock() - c2
             if strang:
@@ -520,7 +597,7 @@ class Fibre:
                 merge = not sync and on_now == stim_on(t + 1.25 * dt)
                 U[self.iu, self.stim_node] = I_s if on_now else 0.0
                 # trailing half of this step, and (merged) the leading half of the next: one call
-                self._react(stepper, t + 0.5 * dt, dt if merge else 0.5 * dt, Y, P, U)
+                self._react(stepper, (t + 0.5 * dt) / ft, (dt if merge else 0.5 * dt) / ft, Y, P, U)
                 half_done = merge
                 timing["reaction"] += clock() - c0
             if not np.all(np.isfinite(Vd)):
@@ -543,7 +620,7 @@ class Fibre:
             prev_rate = rate
             np.maximum(peak, Vd, out=peak)
             if sync:
-                Vn = Y[self.iv]
+                Vn = fV * Y[self.iv]
                 phi_n = self.extracellular_solve(Vn) if strang else phi
                 if end % every == 0:
                     rec_t.append(end * dt)

@@ -12,7 +12,7 @@ import warnings
 
 import numpy as np
 
-from .errors import ModelNotFoundError
+from .errors import ModelNotFoundError, ModelRoleError
 
 
 def bundled_names() -> list[str]:
@@ -30,12 +30,58 @@ def load_bundled(name: str):
         raise ModelNotFoundError(f"no bundled model '{name}'; bundled models: {known}") from None
 
 
+_by_file: dict = {}
+
+
+def load_module_file(path):
+    """Import a compiled kernel module from its file (a cache entry's ``.so``), once per process."""
+    import importlib.machinery
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(path).resolve()
+    if path in _by_file:
+        return _by_file[path]
+    if not path.is_file():
+        raise ModelNotFoundError(f"no compiled kernel module at {path}")
+    name = path.name.split(".", 1)[0]
+    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+    spec = importlib.util.spec_from_file_location(name, str(path), loader=loader)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        loader.exec_module(module)
+    except ImportError as exc:
+        raise ModelNotFoundError(f"{path}: not an importable kernel module ({exc})") from None
+    _by_file[path] = module
+    return module
+
+
+def compile_in_child(cellml, roles=None, parameter_file=None, where: str = "") -> str:
+    """Compile a CellML file through the code generator's cache in a child process; returns the module file.
+
+    The runtime process itself then never imports the code generator (nor sympy, nor libcellml): the
+    child runs ``myoforge compile``, whose one-line error becomes a :class:`ModelNotFoundError`."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "myoforge", "compile", str(cellml)]
+    for role, name in (roles or {}).items():
+        cmd += ["--role", f"{role}={name}"]
+    if parameter_file:
+        cmd += ["--parameter-file", str(parameter_file)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        message = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
+        raise ModelNotFoundError(f"{where}{': ' if where else ''}compiling {cellml} failed: {message}")
+    return proc.stdout.strip().splitlines()[-1]
+
+
 class Kernel:
     """A kernel module plus name lookups, default arrays and index maps."""
 
     def __init__(self, module):
         if isinstance(module, str):
-            module = load_bundled(module)
+            module = load_module_file(module) if module.endswith((".so", ".pyd")) else load_bundled(module)
         self.module = module
         self.n_states = module.N_STATES
         self.state_names = tuple(module.STATE_NAMES)
@@ -52,6 +98,9 @@ class Kernel:
         for message in getattr(module, "UNRECOGNISED_TIME_SWITCHES", ()):
             warnings.warn(f"{module.MODEL_NAME}: {message}", stacklevel=2)
         self.input_has_default = tuple(module.INPUT_HAS_DEFAULT)
+        self.roles = {k: dict(v) for k, v in getattr(module, "ROLES", {}).items()}
+        self.role_candidates = {k: [tuple(c) for c in v] for k, v in getattr(module, "ROLE_CANDIDATES", {}).items()}
+        self.role_notes = tuple(getattr(module, "ROLE_NOTES", ()))
         self.jac_indptr = np.asarray(module.JAC_INDPTR)
         self.jac_indices = np.asarray(module.JAC_INDICES)
 
@@ -75,6 +124,25 @@ class Kernel:
 
     def input_index(self, name: str) -> int:
         return self._index(self.input_names, name, "input")
+
+    def role(self, role: str, needed_for: str = "") -> dict:
+        """The generated module's entry for ``role`` (name, kind, units, runtime_units, factor, source).
+
+        A role the module does not carry is a :class:`ModelRoleError` that lists the candidates (the
+        variables whose units would convert) and how to declare it."""
+        entry = self.roles.get(role)
+        if entry is not None:
+            return entry
+        raise ModelRoleError(self.name, role, self.role_candidates.get(role), needed_for, self.role_notes)
+
+    def membrane_potential(self) -> str | None:
+        """The state to show first: the voltage role, else the only state in units of voltage, else None.
+
+        For display only (plots, summaries); a simulation that couples to the voltage needs the role."""
+        if "voltage" in self.roles:
+            return self.roles["voltage"]["name"]
+        candidates = self.role_candidates.get("voltage", [])
+        return candidates[0][0] if len(candidates) == 1 else None
 
     def initial_state(self, overrides: dict | None = None) -> np.ndarray:
         y = self.module.initial_state()

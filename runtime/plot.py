@@ -3,7 +3,8 @@ from __future__ import annotations
 
 
 def plot_cell(result, path, variables=None, title=None):
-    """Plot chosen variables (default: membrane potential and A_2 if present) against time."""
+    """Plot chosen variables (default: the membrane potential and the crossbridge A_2 role, if declared)
+    against time."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -11,8 +12,9 @@ def plot_cell(result, path, variables=None, title=None):
 
     k = result.kernel
     if variables is None:
-        variables = [n for n in k.state_names if n.endswith("/vS")][:1] or [k.state_names[0]]
-        variables += [n for n in k.state_names if n.endswith("/A_2")][:1]
+        variables = [k.membrane_potential() or k.state_names[0]]
+        if "crossbridge_a2" in k.roles:
+            variables.append(k.roles["crossbridge_a2"]["name"])
     fig, axes = plt.subplots(len(variables), 1, sharex=True, figsize=(8, 2.6 * len(variables)), squeeze=False)
     for ax, name in zip(axes[:, 0], variables):
         ax.plot(result.t, result[name], lw=1)

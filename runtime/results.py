@@ -94,10 +94,11 @@ class CellResult(_ByName):
         return atomic_write(checked_target(path, (".csv",)), write, text=True)
 
     def summary(self, voltage: str | None = None, extra: str | None = None) -> str:
-        """One line: peak of ``voltage`` (default: the first state named like a potential) and its time."""
+        """One line: peak of ``voltage`` (default: the membrane potential, :meth:`Kernel.membrane_potential`,
+        else the first state) and its time."""
         k = self.kernel
         names = k.state_names or k.output_names
-        v = voltage or next((n for n in names if n.endswith("/vS") or n.endswith("/V")), names[0] if names else None)
+        v = voltage or k.membrane_potential() or (names[0] if names else None)
         if v is None:
             line = f"{len(self.t)} output times, no states or outputs"
         else:

@@ -36,6 +36,11 @@ def fresh_cache(tmp_path_factory):
         os.environ["MYOFORGE_CACHE_DIR"] = old
 
 
+# the bundled fast model's roles (cellml_models/models.toml), for compiling the CellML file by hand
+SHORTEN_ROLES = {"voltage": "wal_environment/vS", "stimulus": "wal_environment/I_HH",
+                 "capacitance": "wal_environment/C_m", "crossbridge_a1": "razumova/A_1",
+                 "crossbridge_a2": "razumova/A_2"}
+
 _compiled: dict = {}
 
 
@@ -43,7 +48,8 @@ def compiled(path, **roles):
     """compile_model with a per-session memo (the cache makes repeats cheap anyway)."""
     from myoforge.codegen import compile_model
 
-    key = (str(path), tuple(sorted((k, tuple(v)) for k, v in roles.items())))
+    key = (str(path), repr(sorted((k, sorted(v.items()) if isinstance(v, dict) else list(v))
+                                  for k, v in roles.items())))
     if key not in _compiled:
         _compiled[key] = compile_model(path, **roles)
     return _compiled[key]

@@ -447,14 +447,38 @@ def test_rigid_attachments_transmit_the_fibre_sum():
 def test_a_compiled_models_maxima_are_computed_once_and_cached(tmp_path, monkeypatch):
     """A kernel module that is not bundled: the 40 Hz maxima are computed on first use, written beside the
     module in its cache entry, and read back after (no second simulation)."""
-    from conftest import SHORTEN, compiled
+    from conftest import SHORTEN, SHORTEN_ROLES, compiled
 
     import myoforge.runtime.muscle.simulation as sim
 
-    m = compiled(SHORTEN, inputs=["wal_environment/I_HH"])
+    m = compiled(SHORTEN, roles=SHORTEN_ROLES)
     cached = Path(m.__file__).parent / "activation_maxima_40Hz.json"
     cached.unlink(missing_ok=True)
     first = activation_maxima(m)
     assert cached.exists() and first == pytest.approx(activation_maxima("shorten_fast"), rel=1e-6)
     monkeypatch.setattr(sim, "compute_activation_maxima", lambda model: pytest.fail("computed again"))
     assert activation_maxima(m) == first
+
+
+def test_a_cellml_file_per_fibre_type_drives_the_muscle(tmp_path, fresh_cache):
+    """[murf] fast_model names a CellML file (compiled in a child process through the cache) with its roles:
+    the same Shorten file as the bundled fast model gives the bundled run's force; a model without the
+    crossbridge roles is refused, naming the role the fibre stress needs."""
+    from conftest import SHORTEN, SHORTEN_ROLES
+
+    from myoforge.runtime.errors import ModelRoleError
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    a, _ = simulate_muscle(_tiny(tmp_path, "bundled", duration=20.0), tmp_path / "a")
+    # the same module as test_a_compiled_models_maxima_are_computed_once_and_cached (one compile)
+    roles = "fast_roles = { " + ", ".join(f'{r} = "{n}"' for r, n in SHORTEN_ROLES.items()) + " }"
+    cfg = _tiny(tmp_path, "file", duration=20.0)
+    cfg.write_text(cfg.read_text() + f'fast_model = "{SHORTEN}"\n{roles}\n')
+    b, _ = simulate_muscle(cfg, tmp_path / "b")
+    assert a.spikes == b.spikes
+    assert np.allclose(a.force, b.force, rtol=1e-9, atol=1e-12)
+    hh = Path(__file__).parent / "models" / "hh_axon.cellml"
+    cfg.write_text(_tiny(tmp_path, "hh").read_text() + f'fast_model = "{hh}"\nfast_roles = {{ voltage = '
+                   '"membrane/V", stimulus = "membrane/i_stim" }\n')
+    with pytest.raises(ModelRoleError, match="crossbridge_a1"):
+        simulate_muscle(cfg, tmp_path / "c")

@@ -61,6 +61,9 @@ TIME_BREAKPOINT_OWNERS = tuple(METADATA["time_breakpoint_owners"])
 PERIODIC_BREAKPOINT_OWNERS = tuple(METADATA["periodic_breakpoint_owners"])
 UNRECOGNISED_TIME_SWITCHES = tuple(METADATA["unrecognised_time_switches"])
 INTERMEDIATE_NAMES = tuple(METADATA["intermediates"])
+ROLES = METADATA["roles"]  # role -> name, kind, units, runtime_units, factor (runtime = factor * model), source
+ROLE_CANDIDATES = METADATA["role_candidates"]  # role not given -> [(name, units)] whose units would convert
+ROLE_NOTES = tuple(METADATA["role_notes"])  # file annotations not usable as roles, and why
 N_STATES = {n_states}
 N_PARAMETERS = {n_params}
 N_INPUTS = {n_inputs}
@@ -335,6 +338,9 @@ def metadata(ir, generator: str) -> dict:
         "intermediates": [sym.name for sym, _ in ir.assignments],
         "lu_order": list(ir.lu.order) if ir.lu is not None else [],
         "passes": list(ir.passes_run),
+        "roles": ir.roles,
+        "role_candidates": {k: [list(c) for c in v] for k, v in ir.role_candidates.items()},
+        "role_notes": list(ir.role_notes),
     }
 
 

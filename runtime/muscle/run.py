@@ -41,8 +41,10 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     length_mm = 32.0           # thesis 4.1
     dx_mm = 0.0625
     dt_ms = 0.01
-    fast_model = "shorten_fast"   # a bundled model name
+    fast_model = "shorten_fast"   # a bundled model name, or a CellML file (relative to this file)
     slow_model = "shorten_slow"
+    # fast_roles = { voltage = "membrane/V", stimulus = "membrane/i_stim", crossbridge_a1 = "xb/A_1",
+    #                crossbridge_a2 = "xb/A_2" }   # a CellML file's roles (see docs/own_model.md)
     processes = 1              # worker processes for the MURFs
 
 Every value is checked (type, finite, range) and a bad one is refused with the file, the table and
@@ -74,7 +76,7 @@ _KEYS = {
     "mechanics": {"c1_MPa": float, "c2_MPa": float, "sigma_active_MPa": float, "sigma_passive_MPa": float,
                   "tol": float, "attachments": str},
     "murf": {"length_mm": float, "dx_mm": float, "dt_ms": float, "fast_model": str, "slow_model": str,
-             "processes": int},
+             "fast_roles": dict, "slow_roles": dict, "processes": int},
 }
 
 
@@ -190,8 +192,23 @@ class SimulationConfig:
         from ..kernels import bundled_names
 
         for key in ("fast_model", "slow_model"):
-            if key in f and f[key] not in bundled_names():
-                raise err(f"[murf] {key}", f"no bundled model {f[key]!r}; bundled: {', '.join(bundled_names())}")
+            if key not in f or f[key] in bundled_names():
+                if f"{key[:4]}_roles" in f:
+                    raise err(f"[murf] {key[:4]}_roles", "roles are for a CellML file; the bundled model "
+                              f"{f.get(key, 'shorten_' + key[:4])!r} declares its own")
+                continue
+            if not f[key].endswith(".cellml"):
+                raise err(f"[murf] {key}", f"no bundled model {f[key]!r} (bundled: {', '.join(bundled_names())}); "
+                          "a CellML file must end in .cellml")
+            path = Path(f[key]) if Path(f[key]).is_absolute() or source == "<dict>" else \
+                Path(source).parent / f[key]
+            if not path.is_file():
+                raise err(f"[murf] {key}", f"CellML file not found: {path}")
+            f[key] = str(path)
+        for key in ("fast_roles", "slow_roles"):
+            for role, name in f.get(key, {}).items():
+                if not isinstance(name, str) or "/" not in name:
+                    raise err(f"[murf] {key}", f"role {role} must name \"component/variable\", got {name!r}")
         return cfg
 
     # -- the objects the run needs ------------------------------------------------------------------------
@@ -232,10 +249,17 @@ class SimulationConfig:
     def murf_settings(self):
         from .simulation import MurfSettings
 
+        from ..kernels import compile_in_child
+
         f = self.murf
+        models = {}
+        for kind in ("fast", "slow"):
+            model = f.get(f"{kind}_model", f"shorten_{kind}")
+            if model.endswith(".cellml"):  # compiled (through the cache) by the code generator, in a child
+                model = compile_in_child(model, f.get(f"{kind}_roles"), where=f"{self.source}: [murf] {kind}_model")
+            models[kind] = model
         return MurfSettings(length=f.get("length_mm", 32.0), dx=f.get("dx_mm", 0.0625), dt=f.get("dt_ms", 0.01),
-                            fast_model=f.get("fast_model", "shorten_fast"),
-                            slow_model=f.get("slow_model", "shorten_slow"))
+                            fast_model=models["fast"], slow_model=models["slow"])
 
     def material(self):
         from ..mechanics import MuscleMaterial

@@ -57,11 +57,23 @@ def compute_activation_maxima(model: str, frequency: float = 40.0, duration: flo
     from ..kernels import Kernel
     from ..protocols import OpenPulseTrain
 
+    from ..fibre import stimulus_gain
+
     k = Kernel(model)
-    roles = CellRoles.for_kernel(k)
-    r = simulate(k, duration, dt_out=0.05, rtol=1e-8, atol=1e-10,
-                 inputs={roles.stimulus: OpenPulseTrain(amplitude, width, 1000.0 / frequency, 0.0)})
+    roles = _muscle_roles(k)
+    ft = roles.time_factor  # the pulse train in the model's units: time, stimulus units and sign
+    amp = np.sign(stimulus_gain(k, roles, k.parameters())) * amplitude / roles.stimulus_factor
+    r = simulate(k, duration / ft, dt_out=0.05 / ft, rtol=1e-8, atol=1e-10,
+                 inputs={roles.stimulus: OpenPulseTrain(amp, width / ft, 1000.0 / frequency / ft, 0.0)})
     return {name: float(np.max(r[name])) for name in roles.recorded}
+
+
+def _muscle_roles(kernel) -> CellRoles:
+    """The fibre's roles plus the two crossbridge roles the fibre stress needs (a clear error without)."""
+    roles = CellRoles.for_kernel(kernel)
+    for role in ("crossbridge_a1", "crossbridge_a2"):
+        kernel.role(role, "the muscle's fibre stress (thesis eq. 3.50)")
+    return roles
 
 
 def activation_maxima(model) -> dict:
@@ -77,9 +89,10 @@ def activation_maxima(model) -> dict:
         stored = json.loads(MAXIMA_FILE.read_text())
         if model in stored.get("models", {}):
             return stored["models"][model]
-    module = model.module if isinstance(model, Kernel) else model
+    module = model.module if isinstance(model, Kernel) else Kernel(model).module if isinstance(model, str) else model
     path = getattr(module, "__file__", None)
-    cached = Path(path).parent / "activation_maxima_40Hz.json" if path and not isinstance(module, str) else None
+    bundled = module.__name__.startswith("myoforge.models.")
+    cached = Path(path).parent / "activation_maxima_40Hz.json" if path and not bundled else None
     if cached is not None and cached.exists():
         return json.loads(cached.read_text())
     maxima = compute_activation_maxima(model)

@@ -80,10 +80,14 @@ def _roles(parser):
                         help="constant kept settable at run time; repeatable")
     parser.add_argument("--output", action="append", default=[], metavar="C/V",
                         help="algebraic variable computed by the outputs kernel; repeatable")
+    parser.add_argument("--role", action="append", default=[], metavar="ROLE=C/V",
+                        help="the variable playing a part for the fibre and the muscle: voltage, stimulus, "
+                             "capacitance, time, crossbridge_a1, crossbridge_a2 (e.g. voltage=membrane/V); "
+                             "repeatable; before the parameter file's [roles] and the file's oxmeta annotations")
 
 
-def _bundled_file(model: str):
-    """The CellML file of a bundled model named ``model`` (when no such path exists), else None."""
+def _bundled_spec(model: str):
+    """(CellML file, models.toml entry) of a bundled model named ``model`` (when no such path exists), else None."""
     if Path(model).exists() or model.endswith(".cellml"):
         return None
     try:
@@ -95,15 +99,22 @@ def _bundled_file(model: str):
     folder = Path(bundled.__file__).parent
     models = tomllib.loads((folder / "models.toml").read_text())
     if model in models:
-        return folder / models[model]["file"]
+        return folder / models[model]["file"], models[model]
     return None
+
+
+def _bundled_file(model: str):
+    """The CellML file of a bundled model named ``model`` (when no such path exists), else None."""
+    spec = _bundled_spec(model)
+    return spec[0] if spec else None
 
 
 def _cmd_info(args):
     from myoforge.codegen.pipeline import describe
 
-    path = _bundled_file(args.model) or args.model
-    d = describe(path, args.strict, args.parameter_file)
+    spec = _bundled_spec(args.model)
+    path, roles = (spec[0], [("cellml_models/models.toml", spec[1].get("roles", {}))]) if spec else (args.model, None)
+    d = describe(path, args.strict, args.parameter_file, roles)
     print(f"model {d['name']} ({d['file']}), CellML {d['cellml_version']}, analyser type {d['type']}")
     print(f"variable of integration: {d['voi']}")
     print(f"{len(d['states'])} states:")
@@ -114,6 +125,16 @@ def _cmd_info(args):
     for name, units, value in d["constants"]:
         print(f"  {name} [{units}] = {value}")
     print(f"{len(d['algebraic'])} algebraic variables (possible outputs): {', '.join(d['algebraic']) or 'none'}")
+    print("roles for the fibre and the muscle (declare with --role ROLE=component/variable; docs/own_model.md):")
+    for role, r in d["roles"].items():
+        if "name" in r:
+            print(f"  {role}: {r['name']} [{r['units']}] (from {r['source']})")
+        else:
+            shown = ", ".join(f"{n} [{u}]" for n, u in r["candidates"][:8]) or "none"
+            more = f" and {len(r['candidates']) - 8} more" if len(r["candidates"]) > 8 else ""
+            print(f"  {role}: not declared; candidates by units: {shown}{more}")
+    for note in d["role_notes"]:
+        print(f"  note: {note}")
     for issue in d["issues"]:
         print(f"  {issue}")
     return 0
@@ -124,7 +145,7 @@ def _cmd_generate(args):
 
     src = generate(args.model, args.input, args.parameter, args.output, strict=args.strict,
                    missing_values=args.missing_values,
-                   parameter_file=args.parameter_file)
+                   parameter_file=args.parameter_file, roles=_role_args(args))
     names = src.write(args.o)
     for n in (names[0], names[0].replace(".c", ".h"), names[1]):
         print(Path(args.o) / n)
@@ -136,27 +157,36 @@ def _cmd_compile(args):
 
     mod = compile_model(args.model, args.input, args.parameter, args.output, strict=args.strict,
                         missing_values=args.missing_values,
-                        parameter_file=args.parameter_file)
+                        parameter_file=args.parameter_file, roles=_role_args(args))
     print(mod.__file__)
     return 0
 
 
-def _load_kernel(model: str, roles, strict=False, parameter_file=None, missing_values="refuse"):
+def _role_args(args) -> list:
+    """--role ROLE=C/V as [(source, {role: name})] (an empty list without --role)."""
+    from myoforge.codegen.roles import parse_role_assignments
+
+    table = parse_role_assignments(getattr(args, "role", []))
+    return [("--role", table)] if table else []
+
+
+def _load_kernel(model: str, roles, strict=False, parameter_file=None, missing_values="refuse", model_roles=()):
     from myoforge.runtime import Kernel, bundled_names
 
     if model in bundled_names() or not (model.endswith(".cellml") or Path(model).exists()):
-        if any(roles):
+        if any(roles) or model_roles:
             k = Kernel(model)
+            declared = ", ".join(f"{r}={e['name']}" for r, e in k.roles.items()) or "none"
             raise ValueError(
-                f"--input/--parameter/--output choose the roles of a CellML file's variables at generation; the "
-                f"bundled {model} was built with inputs {', '.join(k.input_names) or 'none'}, parameters "
-                f"{', '.join(k.parameter_names) or 'none'} and outputs {', '.join(k.output_names) or 'none'}: give "
-                f"the CellML file ({_bundled_file(model) or 'its path'}) to choose others")
+                f"--input/--parameter/--output/--role choose the roles of a CellML file's variables at generation; "
+                f"the bundled {model} was built with inputs {', '.join(k.input_names) or 'none'}, parameters "
+                f"{', '.join(k.parameter_names) or 'none'}, outputs {', '.join(k.output_names) or 'none'} and "
+                f"roles {declared}: give the CellML file ({_bundled_file(model) or 'its path'}) to choose others")
         return Kernel(model)
     from myoforge.codegen import compile_model
 
     return Kernel(compile_model(model, *roles, strict=strict, parameter_file=parameter_file,
-                                missing_values=missing_values))
+                                missing_values=missing_values, roles=model_roles))
 
 
 def _check_targets(args, save_suffixes):
@@ -185,7 +215,7 @@ def _cmd_simulate_cell(args):
 
     _check_targets(args, (".npz", ".csv"))
     kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file,
-                          args.missing_values)
+                          args.missing_values, _role_args(args))
     inputs = {}
     if args.protocol and args.protocol != "builtin":
         if not kernel.input_names:
@@ -195,7 +225,7 @@ def _cmd_simulate_cell(args):
     dt_out = args.dt_out or args.duration / 20000.0
     result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
                       atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True)
-    a2 = next((n for n in kernel.state_names if n.endswith("/A_2")), None)
+    a2 = kernel.roles.get("crossbridge_a2", {}).get("name")
     print(result.summary(extra=a2))
     def plot(path):
         from myoforge.runtime.plot import plot_cell
@@ -211,7 +241,11 @@ def _cmd_simulate_fibre(args):
     from myoforge.runtime.fibre import simulate_fibre
 
     _check_targets(args, (".npz",))
-    kernel = _load_kernel(args.model, ((), (), ()), args.strict, args.parameter_file, args.missing_values)
+    from myoforge.runtime.fibre import CellRoles
+
+    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file,
+                          args.missing_values, _role_args(args))
+    roles = CellRoles.for_kernel(kernel, capacitance_value=args.capacitance)
     stim = args.stimulus
     if stim not in ("end", "centre", "center"):
         if not stim.isdigit():
@@ -222,7 +256,7 @@ def _cmd_simulate_fibre(args):
     result = simulate_fibre(kernel, args.duration, length=args.length, dx=args.dx, stimulus=stim,
                             firing_times=firing, dt=args.dt, splitting=args.split, theta=theta,
                             coupling=args.coupling, reaction=args.reaction, dt_record=args.dt_record,
-                            progress=True)
+                            progress=True, roles=roles, stimulus_current=args.stimulus_current)
     st = result.stats
     print(f"{result.model}: {len(result.x)} nodes, dx = {args.dx} mm, dt = {args.dt} ms, {args.split} splitting, "
           f"{args.reaction} reaction")
@@ -389,9 +423,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="phi_e in the diffusion step: from the previous step (thesis) or solved with it")
     s.add_argument("--reaction", choices=("sdirk2", "backward_euler", "heun", "lsoda"), default="sdirk2")
     s.add_argument("--dt-record", type=_number("positive"), default=0.1, help="ms between recorded V, phi_e (default 0.1)")
+    s.add_argument("--stimulus-current", type=_number("positive"), default=8000.0,
+                   help="uA/mm^3 at the stimulated node (default 8000, the thesis')")
+    s.add_argument("--capacitance", type=_number("positive"), default=None, metavar="UF_PER_CM2",
+                   help="specific membrane capacitance, for a model whose stimulus is a current per capacitance "
+                        "(A/F) and that declares no capacitance per area")
     s.add_argument("--save", default=None, metavar="NPZ")
     s.add_argument("--plot", default=None, metavar="PNG")
-    _source(s)
+    _roles(s)
     s.set_defaults(func=_cmd_simulate_fibre)
 
     s = sub.add_parser("build-muscle", help="mesh, mechanical fibres and motor units from a TOML configuration")
