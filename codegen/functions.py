@@ -8,10 +8,48 @@
   (value 1); :class:`DZOverExpm1` is its derivative (value -1/2 at 0).  The
   singularity pass rewrites Hodgkin-Huxley/GHK removable singularities into
   them; the C printer maps them to helpers in the kernel preamble.
+- :class:`PowInt` is ``b**n`` for a product ``b`` and a large integer ``n``,
+  kept as one power: sympy distributes ``(y/K)**85`` into ``y**85 * K**-85``,
+  whose factors overflow a double (``K**-85`` folded to ``inf``) where the
+  power itself does not.
 """
 from __future__ import annotations
 
 import sympy as sp
+
+POWINT_MIN = 9  # |n| below this: c**n of any coefficient a model carries stays inside double range
+
+
+class PowInt(sp.Function):
+    """``b**n``, ``n`` an integer, not distributed over the factors of ``b``."""
+
+    nargs = 2
+
+    @classmethod
+    def eval(cls, b, n):
+        if not b.is_Mul or (b.is_Number and n.is_Number):
+            return b ** n
+        return None
+
+    def fdiff(self, argindex=1):
+        b, n = self.args
+        if argindex == 1:
+            return n * PowInt(b, n - 1)
+        raise sp.ArgumentIndexError(self, argindex)
+
+    def _eval_evalf(self, prec):
+        b = self.args[0].evalf(prec)
+        return (b ** self.args[1]).evalf(prec) if b.is_Number else None
+
+    def _eval_is_real(self):
+        return self.args[0].is_real
+
+
+def power(b, e):
+    """``b**e`` as the lifter builds it: :class:`PowInt` where sympy would distribute a large integer power."""
+    if e.is_Integer and abs(int(e)) >= POWINT_MIN and b.is_Mul:
+        return PowInt(b, e)
+    return b ** e
 
 
 class IfElse(sp.Function):

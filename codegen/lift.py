@@ -14,7 +14,7 @@ import libcellml
 import sympy as sp
 
 from .errors import CellMLError, Issue, UnsupportedModelError
-from .functions import Exp, IfElse, nla_solver
+from .functions import Exp, IfElse, nla_solver, power
 from .frontend import AnalysedModel, analyse_model, find_variable
 from .ir import ModelIR, Var, dependency_order, topological_sort
 
@@ -114,7 +114,7 @@ class AstLifter:
         if t == A.DIVIDE:
             return self.numeric(self.lift(left)) / self.numeric(self.lift(right))
         if t == A.POWER:
-            return self.numeric(self.lift(left)) ** self.numeric(self.lift(right))
+            return power(self.numeric(self.lift(left)), self.numeric(self.lift(right)))
         if t == A.ROOT:
             kids = [k for k in (left, right) if k is not None]
             degree = [k for k in kids if k.type() == A.DEGREE]

@@ -151,7 +151,7 @@ def find_time_breakpoints(ir):
 
 def evaluate_breakpoints(ir):
     """The breakpoints at the parameters' default values: (finite floats, [(offset, period)])."""
-    values = {v.symbol: v.value for v in ir.parameters}
+    values = {v.symbol: v.value for v in ir.parameters} | dict(ir.constants)  # constants kept unfolded
     finite = [float(sp.sympify(e).xreplace(values)) for e in ir.breakpoints]
     periodic = [(float(sp.sympify(o).xreplace(values)), float(sp.sympify(p).xreplace(values)))
                 for o, p in ir.periodic_breakpoints]

@@ -25,11 +25,13 @@ with glibc's libmvec (``-fopenmp-simd -lmvec``).
 """
 from __future__ import annotations
 
+import math
 import re
 
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
+from ..errors import CodegenError
 from ..functions import NlaSolveBase
 from ..ir import dependency_order
 
@@ -119,6 +121,10 @@ class CKernelPrinter(C99CodePrinter):
         args = ", ".join(self._print(a) for a in expr.args)
         return f"{self.nla_prefix}_nla{expr.index}({args})"
 
+    def _print_PowInt(self, expr):
+        b, n = expr.args
+        return f"pow({self._print(b)}, {self._literal(float(n), n)})"
+
     def _print_ZOverExpm1(self, expr):
         return f"mf_zexpm1({self._print(expr.args[0])})"
 
@@ -140,14 +146,19 @@ class CKernelPrinter(C99CodePrinter):
     def _print_NegativeInfinity(self, expr):
         return "-INFINITY"
 
+    def _literal(self, value: float, expr) -> str:
+        if not math.isfinite(value):  # never an identifier 'inf' in C
+            raise CodegenError(f"the number {expr} is beyond the range of a C double")
+        return repr(value)
+
     def _print_Float(self, expr):
-        return repr(float(expr))
+        return self._literal(float(expr), expr)
 
     def _print_Rational(self, expr):
-        return f"({float(expr.p)!r}/{float(expr.q)!r})"
+        return f"({self._literal(float(expr.p), expr)}/{self._literal(float(expr.q), expr)})"
 
     def _print_Integer(self, expr):
-        return f"{int(expr)}.0" if abs(int(expr)) < 2**53 else repr(float(expr))
+        return f"{int(expr)}.0" if abs(int(expr)) < 2**53 else self._literal(float(expr), expr)
 
     def _print_Mod(self, expr):
         a, b = expr.args
@@ -189,6 +200,8 @@ class KernelSource:
             m[v.symbol] = f"p[{j}{idx}"
         for j, v in enumerate(ir.inputs):
             m[v.symbol] = f"u[{j}{idx}"
+        for sym, value in ir.constants.items():  # constants kept unfolded (fold_constants: range)
+            m[sym] = f"({value!r})"
         return m
 
     def _definitions(self):
