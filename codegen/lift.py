@@ -361,6 +361,9 @@ def _time_only_definition(assignments, target, states, constants):
     return expr.subs({k: v for k, v in constants.items() if v is not None})
 
 
+ALL_PARAMETERS = "all"  # parameters=["all"]: keep every literal constant a run-time parameter
+
+
 def lift_model(
     path,
     inputs=(),
@@ -373,6 +376,9 @@ def lift_model(
     roles=None,
 ) -> ModelIR:
     """Analyse ``path`` and build the IR with the given roles.
+
+    ``parameters`` may hold ``"all"``: every literal constant (not an input)
+    stays a parameter, settable at run time without recompiling.
 
     ``inputs`` are supplied from outside at run time (their own equation, if
     it depends on time only, is kept as the built-in default, e.g. a model's
@@ -405,7 +411,7 @@ def lift_model(
     resolved, role_notes = resolve(analysed, roles, read_model_text(path, strict)[0])
     inputs, parameters = list(inputs), list(parameters)
     given = {"input": {_canonical(analysed, q) for q in inputs},
-             "parameter": {_canonical(analysed, q) for q in parameters}}
+             "parameter": {_canonical(analysed, q) for q in parameters if q != ALL_PARAMETERS}}
     for role, r in list(resolved.items()):
         problem = _role_problem(role, _canonical(analysed, r.name), meta, voi, given, assignments, states, constants)
         if problem is None:
@@ -438,6 +444,11 @@ def lift_model(
         defaults.append(builtin)
 
     param_vars = []
+    if ALL_PARAMETERS in parameters:
+        # every literal constant left (not an input) becomes a parameter, the explicitly named ones first
+        named = [q for q in parameters if q != ALL_PARAMETERS]
+        seen = {_canonical(analysed, q) for q in named}
+        parameters = named + [meta[s].qname for s, v in constants.items() if v is not None and s not in seen]
     for q in parameters:
         sym = _canonical(analysed, q)
         var = meta.get(sym)

@@ -66,7 +66,7 @@ def _as_list(x):
     if x is None:
         return []
     if isinstance(x, str):
-        return [x]
+        return [x]  # parameters="all" -> ["all"]: every constant (lift.ALL_PARAMETERS)
     return list(x)
 
 
@@ -164,6 +164,8 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
 
     ``strict`` turns the lenient repairs off (:mod:`.repair`); ``parameter_file``
     (TOML) supplies values for variables the model leaves without one;
+    ``parameters="all"`` keeps every literal constant a run-time parameter (nothing
+    folded: slower kernels, see ``benchmarks/all_parameters.py``);
     ``missing_values="zero"`` sets every value still missing to 0, with a warning
     per variable (Myokit's behaviour; the default refuses such a model); ``roles``
     ({role: "component/variable"} or [(source, {...})]) name the variables the

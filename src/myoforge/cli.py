@@ -78,6 +78,8 @@ def _roles(parser):
                         help="variable supplied at run time (e.g. wal_environment/I_HH); repeatable")
     parser.add_argument("--parameter", action="append", default=[], metavar="C/V",
                         help="constant kept settable at run time; repeatable")
+    parser.add_argument("--all-parameters", action="append_const", const="all", dest="parameter",
+                        help="keep every constant settable at run time (nothing folded; slower kernels)")
     parser.add_argument("--output", action="append", default=[], metavar="C/V",
                         help="algebraic variable computed by the outputs kernel; repeatable")
     parser.add_argument("--role", action="append", default=[], metavar="ROLE=C/V",
