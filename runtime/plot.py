@@ -10,25 +10,48 @@ def plot_cell(result, path, variables=None, title=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    import numpy as np
+
     k = result.kernel
     if variables is None:
         variables = [k.membrane_potential() or k.state_names[0]]
         if "crossbridge_a2" in k.roles:
             variables.append(k.roles["crossbridge_a2"]["name"])
+    for name in variables:
+        result[name]  # an unknown name fails here, naming the alternatives, before a figure is made
     fig, axes = plt.subplots(len(variables), 1, sharex=True, figsize=(8, 2.6 * len(variables)), squeeze=False)
+    # the stimulus: where the stimulus role (else the first input) is nonzero, shaded on every panel
+    stim = k.roles.get("stimulus", {}).get("name") or (k.input_names[0] if k.input_names else None)
+    on = None
+    if stim is not None and stim in result.names():
+        on = np.abs(np.asarray(result[stim])) > 0
     for ax, name in zip(axes[:, 0], variables):
         ax.plot(result.t, result[name], lw=1)
-        ax.set_ylabel(f"{name}\n[{result.units(name)}]")
+        ax.set_ylabel(f"{_label(name)}\n[{_units(result.units(name))}]")
         ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel(f"{k.voi_name} [{result.units(k.voi_name)}]")
+        if on is not None and on.any():
+            ax.fill_between(result.t, 0, 1, where=on, transform=ax.get_xaxis_transform(), color="0.5",
+                            alpha=0.3, lw=0, label=f"stimulus on ({stim.rsplit('/', 1)[-1]})")
+    if on is not None and on.any():
+        axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel(f"time [{_units(result.units(k.voi_name))}]")
     fig.suptitle(title or k.name)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
+def probe_positions(result) -> list:
+    """1/4, 1/2 and 3/4 of the way from the stimulus to the farther end: distinct traces also for a centre
+    stimulus (where 1/4 and 3/4 of the fibre mirror each other)."""
+    s = result.x[result.stimulus_node]
+    far = result.x[-1] if result.x[-1] - s >= s - result.x[0] else result.x[0]
+    return [s + f * (far - s) for f in (0.25, 0.5, 0.75)]
+
+
 def plot_fibre(result, path, positions=None, title=None):
-    """Space-time map of V and the APs at chosen positions (mm; default 1/4, 1/2, 3/4 of the fibre)."""
+    """Space-time map of V and the APs at chosen positions (mm; default :func:`probe_positions`), with the
+    stimulus times marked."""
     import matplotlib
     import numpy as np
 
@@ -36,7 +59,7 @@ def plot_fibre(result, path, positions=None, title=None):
     import matplotlib.pyplot as plt
 
     if positions is None:
-        positions = [result.x[-1] * f for f in (0.25, 0.5, 0.75)]
+        positions = probe_positions(result)
     fig, (a, b) = plt.subplots(2, 1, figsize=(8, 7))
     top = result.propagated_peak() if np.isfinite(result.propagated_peak()) else float(np.max(result.V))
     im = a.pcolormesh(result.x, result.t, result.V, shading="auto", cmap="viridis",
@@ -47,6 +70,10 @@ def plot_fibre(result, path, positions=None, title=None):
     for xp in positions:
         i = result.node(xp)
         b.plot(result.t, result.V[:, i], lw=1, label=f"x = {result.x[i]:.2f} mm")
+    for j, ts in enumerate(result.stimulus_times):
+        if result.t[0] <= ts <= result.t[-1]:
+            b.axvline(ts, color="0.3", lw=0.8, ls="--",
+                      label=f"stimulus at x = {result.x[result.stimulus_node]:.2f} mm" if j == 0 else None)
     b.set_xlabel("t [ms]")
     b.set_ylabel("V [mV]")
     b.grid(alpha=0.3)
@@ -55,3 +82,17 @@ def plot_fibre(result, path, positions=None, title=None):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _label(name: str) -> str:
+    """``component/variable`` as an axis label: the variable, then its component in brackets."""
+    comp, _, var = name.rpartition("/")
+    return f"{var} ({comp})" if comp else var
+
+
+_UNIT_NAMES = {"millivolt": "mV", "millisecond": "ms", "micromolar": "uM", "millimolar": "mM",
+               "microA_per_cm2": "uA/cm^2", "microF_per_cm2": "uF/cm^2", "dimensionless": "-"}
+
+
+def _units(units: str) -> str:
+    return _UNIT_NAMES.get(units, units.replace("_per_", "/"))

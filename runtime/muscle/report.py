@@ -191,12 +191,17 @@ def plot_motor_units(s: MuscleStructure, units, path):
         ca, cb = view(mu.centre[u - 1][None])
         t = np.linspace(0, 2 * np.pi, 200)
         R = mu.radius[u - 1]
-        ax.plot(ca + R * np.cos(t), cb + R * np.sin(t), color="k", lw=0.8)
-        ax.plot(ca, cb, "ko", ms=4)
+        ax.plot(ca + R * np.cos(t), cb + R * np.sin(t), color="k", lw=0.8,
+                label="territory: the ball of eq. 4.12 cut through its centre")
+        ax.plot(ca, cb, "ko", ms=4, label="territory centre")
+        ax.plot([], [], color=colour, lw=1.2, label=f"this unit's fibres ({'slow' if mu.slow[u - 1] else 'fast'})")
+        ax.plot([], [], color="0.75", lw=1.2, label="all fibres")
         na, nb = view(mm.mesh.nodes)
-        ax.set_xlim(na.min() - 2, na.max() + 2)
-        ax.set_ylim(nb.min() - 2, nb.max() + 2)
+        # the panel holds the muscle and the whole territory circle
+        ax.set_xlim(min(na.min(), ca[0] - R) - 2, max(na.max(), ca[0] + R) + 2)
+        ax.set_ylim(min(nb.min(), cb[0] - R) - 2, max(nb.max(), cb[0] + R) + 2)
         ax.set_aspect("equal")
+        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7, frameon=False)
         ax.set_title(f"motor unit {u}: {'slow' if mu.slow[u - 1] else 'fast'}, {mu.sizes[u - 1]} fibres, "
                      f"territory radius {R:.1f} mm ({mu.growth_steps[u - 1]} growth steps)", fontsize=9)
         ax.set_ylabel("depth, mm")

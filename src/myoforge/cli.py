@@ -224,6 +224,12 @@ def _cmd_simulate_cell(args):
             raise ValueError(f"{kernel.name} has no inputs for --protocol to drive")
         target = args.protocol_input or kernel.input_names[0]
         inputs[target] = parse_protocol(args.protocol)
+    known = set(kernel.state_names) | set(kernel.output_names) | set(kernel.input_names)
+    for name in args.plot_states or ():
+        if name not in known:
+            close = [n for n in sorted(known) if n.rsplit("/", 1)[-1] == name.rsplit("/", 1)[-1]]
+            raise ValueError(f"--plot-states: {kernel.name} has no state, output or input '{name}'"
+                             + (f"; did you mean {', '.join(close)}?" if close else ""))
     dt_out = args.dt_out or args.duration / 20000.0
     result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
                       atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True)
@@ -232,7 +238,7 @@ def _cmd_simulate_cell(args):
     def plot(path):
         from myoforge.runtime.plot import plot_cell
 
-        plot_cell(result, path)
+        plot_cell(result, path, variables=args.plot_states or None)
 
     return _write_outputs(args, result.to_csv if str(args.save).lower().endswith(".csv") else result.to_npz, plot)
 
@@ -407,6 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--backend", choices=("auto", "lsoda", "cvode"), default="auto",
                    help="auto: CVODE+KLU in C where built, else LSODA (SciPy)")
     s.add_argument("--plot", default=None, metavar="PNG")
+    s.add_argument("--plot-states", type=lambda v: [x.strip() for x in v.split(",") if x.strip()], default=None,
+                   metavar="C/V,C/V", help="what --plot shows, one panel each (states, outputs or inputs; default: "
+                                           "the membrane potential and A_2 where declared)")
     s.add_argument("--save", default=None, metavar="NPZ|CSV")
     _roles(s)
     s.set_defaults(func=_cmd_simulate_cell)
