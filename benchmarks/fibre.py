@@ -105,13 +105,78 @@ def work_precision(duration):
                   flush=True)
 
 
+def murf_trains(duration, heun_ms):
+    """The MURFs a whole-muscle run uses (32 mm, centre-stimulated, 10 Hz slow and 40 Hz fast trains): fixed
+    dt = 0.01 against adaptive multirate steps (Fibre.run(adaptive=True)) and explicit Heun at its stable
+    sub-step, each against a fine fixed-step reference (dt = 0.005 ms).  Errors: max over nodes and 1-ms
+    samples of |A - A_ref| / range(A_ref), for A_1 and A_2; CV relative.  Heun runs ``heun_ms`` ms only (its
+    CPU time is scaled to the full duration for the ratio; its error is over its own span)."""
+    from myoforge.runtime.fibre import Fibre, FibreParameters
+
+    p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
+    print()
+    print(f"MURF trains, 32 mm, 513 nodes, centre stimulus, {duration:g} ms; errors against fixed dt = 0.005 ms")
+    print("| model, train | scheme | CPU s | x fixed | A_1 err % | A_2 err % | CV err % |")
+    print("|---|---|---|---|---|---|---|")
+    notes = []
+    for model, hz in (("shorten_slow", 10.0), ("shorten_fast", 40.0)):
+        firing = tuple(np.arange(0.0, duration, 1000.0 / hz) + 0.5)
+
+        def go(span=duration, dt=0.01, **kw):
+            t0 = time.process_time()
+            r = Fibre(model, p, dt=dt, **{k: v for k, v in kw.items() if k in ("reaction", "reaction_substeps")}).run(
+                span, firing_times=[f for f in firing if f < span], dt_record=1.0,
+                **{k: v for k, v in kw.items() if k == "adaptive"})
+            return r, time.process_time() - t0
+
+        ref, _ = go(dt=0.005)
+        ref_short = None
+        rows = [("fixed dt 0.01", *go()), ("adaptive", *go(adaptive=True))]
+        for nsub in (30, 40, 60, 80, 120, 160):  # the fewest Heun sub-steps per 0.01 ms that stay stable
+            try:
+                r_h, cpu_h = go(span=heun_ms, reaction="heun", reaction_substeps=nsub)
+                break
+            except IntegrationError:
+                continue
+        else:
+            raise SystemExit(f"{model}: Heun unstable up to 160 sub-steps per 0.01 ms")
+        fixed_cpu = rows[0][2]
+        for label, r, cpu in rows + [(f"Heun, {nsub} sub-steps ({heun_ms:g} ms)", r_h, cpu_h * duration / heun_ms)]:
+            m = len(r.t_murf)
+            if m != len(ref.t_murf):
+                ref_short = ref_short or {n: ref.murf[n][:m] for n in ref.murf}
+                base = ref_short
+            else:
+                base = ref.murf
+            errs = [100 * np.max(np.abs(r.murf[n] - base[n])) / (base[n].max() - base[n].min()) for n in base]
+            try:
+                cv = 100 * (r.conduction_velocity() / ref.conduction_velocity() - 1)
+            except ValueError:
+                cv = float("nan")
+            print(f"| {model} {hz:g} Hz | {label} | {cpu:.1f} | {fixed_cpu / cpu:.2f} | {errs[0]:.3f} | {errs[1]:.3f} | "
+                  f"{cv:+.3f} |", flush=True)
+        (_, fx, _), (_, ad, _) = rows
+        vs = [100 * np.max(np.abs(ad.murf[n] - fx.murf[n])) / (fx.murf[n].max() - fx.murf[n].min()) for n in fx.murf]
+        notes.append(f"{model} {hz:g} Hz: adaptive against fixed dt 0.01: A_1 {vs[0]:.3f} %, A_2 {vs[1]:.3f} % of "
+                     f"range, CV {100 * (ad.conduction_velocity() / fx.conduction_velocity() - 1):+.4f} %")
+    for line in notes:
+        print(line)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="8 ms instead of 30")
+    ap.add_argument("--murf", action="store_true",
+                    help="only the MURF trains (10 Hz slow, 40 Hz fast, 500 ms): fixed, adaptive and Heun")
+    ap.add_argument("--murf-ms", type=float, default=500.0, help="length of the MURF trains (default 500)")
     ap.add_argument("--work-precision", action="store_true",
                     help="also: CV error against a dt-converged reference vs CPU time, for several splittings and dt")
     args = ap.parse_args()
     pinned = pin_one_core()
+    if args.murf:
+        print(f"{'pinned to one core' if pinned else 'not pinned'}")
+        murf_trains(args.murf_ms, heun_ms=min(args.murf_ms, 50.0))
+        return
     duration = 8.0 if args.quick else 30.0
     nodes = 513
     print(f"fast fibre, 32 mm at 0.0625 mm ({nodes} nodes), {duration} ms, Godunov dt = 0.01 ms; "

@@ -55,6 +55,7 @@ are the models' 1 and 0.58 uF/cm^2.
 """
 from __future__ import annotations
 
+import math
 import time as _time
 from dataclasses import dataclass, field
 
@@ -427,21 +428,28 @@ class Fibre:
         # Rannacher start-up: Crank-Nicolson rings on the stimulus spike (its amplification tends to -1 for
         # the grid's highest modes), so steps during a pulse and the two after it use implicit Euler
         self._A_ie = _SPDTridiagonal(md + dt * kd, me + dt * ke, self.solver) if th < 1.0 else self._A
+        self._A_long = {}  # multiple of dt -> implicit-Euler matrix (adaptive runs)
         (ld, le) = self.L
         # phi_e gauge: pin node 0, then shift to zero mean (L is singular with no-flux ends)
         self._Lr = _SPDTridiagonal(ld[1:].copy(), le[1:].copy(), self.solver)
         w = tridiag_matvec(*self.M0, np.ones(self.n))  # int phi_M: the mean is w . phi / length
         self._mean_weights = w / w.sum()
 
-    def diffusion_step(self, V_hat, phi_e, implicit_euler: bool = False):
-        """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n (``implicit_euler``: theta = 1 for this step)."""
-        th, dt = (1.0 if implicit_euler else self.theta), self.dt
+    def diffusion_step(self, V_hat, phi_e, implicit_euler: bool = False, multiple: int = 1):
+        """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n (``implicit_euler``: theta = 1 for this step;
+        ``multiple``: a step of ``multiple`` dt, implicit Euler, for the adaptive run)."""
+        th, dt = (1.0 if implicit_euler or multiple > 1 else self.theta), self.dt * multiple
         (md, me), (kd, ke) = self.M, self.K_diff
         b = tridiag_matvec(md, me, V_hat)
         if th < 1.0:
             b -= (1.0 - th) * dt * tridiag_matvec(kd, ke, V_hat)
         if self.coupling == "lagged":
             b -= dt * tridiag_matvec(*self.K, phi_e)
+        if multiple > 1:
+            A = self._A_long.get(multiple)
+            if A is None:
+                A = self._A_long[multiple] = _SPDTridiagonal(md + dt * kd, me + dt * ke, self.solver)
+            return A.solve(b)
         return (self._A_ie if th == 1.0 else self._A).solve(b)
 
     def extracellular_solve(self, V, i_e=None):
@@ -496,8 +504,21 @@ class Fibre:
 
     # -- driver -------------------------------------------------------------
     def run(self, duration: float, *, firing_times=(0.0,), dt_record: float = 0.1, dt_murf: float = 1.0,
-            probes=(), y0=None, activation_threshold: float = -20.0, progress: bool = False) -> FibreResult:
+            probes=(), y0=None, activation_threshold: float = -20.0, progress: bool = False,
+            adaptive: bool = False, dt_max: float = 0.5, dv_max: float = 0.25,
+            lead: float = 0.05) -> FibreResult:
         """Simulate ``duration`` ms; the stimulated node gets a pulse at each of ``firing_times``.
+
+        ``adaptive``: multirate in time.  The nodes are cut into blocks (2 x ``block`` nodes); each block's
+        reaction step is as long as its nodes' V allows: a multiple L of ``dt`` (a divisor of the recording
+        intervals, at most ``dt_max``) with L dt |dV/dt| <= ``dv_max`` mV for every node of the block, grown
+        one divisor at a time while that holds, and ``dt`` again as soon as an upstroke or the foot of an
+        approaching wave raises |dV/dt| (checked after every ``dt``).  A waiting block's reaction is done in
+        one step at the end of its wait (Godunov splitting with the diffusion steps in between), and every
+        block reacts at every recording time.  While no node moves (all blocks at the longest step), the
+        diffusion steps are as long too.  The stimulated block has steps of ``dt`` from ``lead`` ms before
+        each pulse to ``dt`` after it.  Needs Godunov splitting, implicit Euler diffusion and an implicit
+        reaction (SDIRK2, L-stable, or backward Euler).
 
         A pulse is on during the reaction steps whose midpoint lies inside
         ``[t_k, t_k + stimulus_duration)`` (pulse edges on the dt grid are exact).
@@ -526,6 +547,28 @@ class Fibre:
         if every < 1 or abs(every * dt - dt_record) > 1e-9 or every_murf < 1 or abs(every_murf * dt - dt_murf) > 1e-9:
             raise ValueError(f"dt_record ({dt_record}) and dt_murf ({dt_murf}) must be multiples of dt ({dt})")
         firing = np.sort(np.asarray(firing_times, dtype=float))
+        if adaptive:
+            if self.splitting != "godunov" or self.theta != 1.0 or self.reaction not in ("sdirk2", "backward_euler"):
+                raise ValueError("adaptive steps need Godunov splitting, implicit-Euler diffusion and an implicit "
+                                 f"reaction (sdirk2, backward_euler); got {self.splitting}, theta {self.theta}, "
+                                 f"{self.reaction}")
+            _check_number("dt_max", dt_max, positive=True)
+            _check_number("dv_max", dv_max, positive=True)
+            _check_number("lead", lead, nonnegative=True)
+        # step lengths (in dt) that divide the recording intervals, so that steps of one length tile them
+        # exactly and a block keeps one step length (and its Jacobian) for as long as it rests
+        base = math.gcd(every, every_murf)
+        levels = [d for d in range(1, base + 1) if base % d == 0 and d * dt <= dt_max * (1 + 1e-9)] or [1]
+        if not adaptive:
+            levels = [1]
+        max_mult = levels[-1]
+
+        def grow(m, at):
+            """The next longer step after ``m`` that starts aligned at tick ``at``."""
+            bigger = [d for d in levels if d <= (levels[min(levels.index(m) + 1, len(levels) - 1)]) and at % d == 0]
+            return bigger[-1] if bigger else 1
+        # tick (multiple of dt) of each pulse start: steps from ``lead`` before it are dt again
+        pulse_ticks = np.floor((firing - lead) / dt + 1e-9).astype(np.int64) if adaptive else np.zeros(0, np.int64)
         ns, n = k.n_states, self.n
         y_start = k.initial_state() if y0 is None else np.asarray(y0, dtype=float)
         if y_start.shape not in ((ns,), (ns, n)):
@@ -537,6 +580,36 @@ class Fibre:
         I_s = self._stim_scale * UA_PER_CM2_PER_UA_PER_MM2 * pr.stimulus_current / pr.Am
         fV, ft = self.roles.voltage_factor, self.roles.time_factor  # model -> mV, ms
         stepper = self._make_stepper()
+        if adaptive:  # one stepper per block of nodes, so that each block keeps its own Jacobian
+            B = self._block * 2
+            bounds = [(a, min(a + B, n)) for a in range(0, n, B)]
+            steppers = [self._make_stepper() for _ in bounds]
+            P_blocks = [np.ascontiguousarray(P[:, a:b]) for a, b in bounds]
+            pend_t0 = np.zeros(len(bounds))   # start of each block's reaction not yet done
+            level = np.ones(len(bounds), dtype=np.int64)  # this block's reaction step, in dt
+            cap = np.ones(len(bounds), dtype=np.int64)  # the longest step its nodes' dV/dt allows now
+            active = np.ones(len(bounds), dtype=bool)  # the stimulated block around a pulse
+            stim_block = next(i for i, (a, b) in enumerate(bounds) if a <= self.stim_node < b)
+            starts = np.array([a for a, _ in bounds])
+            level_arr = np.array(levels, dtype=np.int64)
+            lazy = [0, 0]  # block reactions done, block reactions deferred
+
+            def react_block(i, t_to):
+                """Block i's reaction from its pending start to ``t_to`` (ms)."""
+                a, b = bounds[i]
+                h_b = t_to - pend_t0[i]
+                if h_b <= 1e-12:
+                    return
+                Yb = np.ascontiguousarray(Y[:, a:b])
+                Ub = np.ascontiguousarray(U[:, a:b])
+                fail = steppers[i].advance(pend_t0[i] / ft, h_b / ft, Yb, P_blocks[i], Ub, nsub=self.reaction_substeps)
+                if fail is not None:
+                    raise IntegrationError(
+                        f"{self.kernel.name}: the {self.reaction} reaction step failed at t = {fail[0] * ft:.6g} ms, "
+                        f"node {a + fail[1]}; try a smaller dt or dt_max")
+                Y[:, a:b] = Yb
+                pend_t0[i] = t_to
+                lazy[0] += 1
 
         V = fV * Y[self.iv]
         phi = self.extracellular_solve(V)
@@ -569,21 +642,50 @@ class Fibre:
         strang = self.splitting == "strang"
         half_done = False  # Strang: this step's leading half-reaction was merged into the last step's trailing one
         V_old = fV * Y[self.iv]
-        for step in range(n_steps):
-            t = step * dt
-            end = step + 1
+        tick, step, mult = 0, 0, 1  # time in multiples of dt; steps taken; this step's multiple of dt
+        step_t, step_h = [], []  # start and length of each step (activation times)
+        n_long = 0
+        while tick < n_steps:
+            if adaptive:
+                nxt = min((tick // every + 1) * every, (tick // every_murf + 1) * every_murf, n_steps)
+                j = np.searchsorted(pulse_ticks, tick, side="right")
+                if j < len(pulse_ticks):
+                    nxt = min(nxt, max(int(pulse_ticks[j]), tick + 1))
+                if stim_on((tick + 0.5) * dt) or (j > 0 and tick * dt < firing[j - 1] + pr.stimulus_duration + dt):
+                    mult = 1
+                if tick + mult > nxt or tick % mult:
+                    mult = max(d for d in levels if tick + d <= nxt and tick % d == 0) if tick + 1 <= nxt else 1
+            h = mult * dt
+            t = tick * dt
+            end = tick + mult
+            step_t.append(t)
+            step_h.append(h)
+            n_long += mult > 1
             sync = (end % every == 0 or end % every_murf == 0 or end == n_steps or bool(probes))
             c0 = clock()
-            if not strang:
-                U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * dt) else 0.0
-                self._react(stepper, t / ft, dt / ft, Y, P, U)
+            if adaptive:
+                # a block reacts now if it is excited, if its wait is over, at a recording time or before a
+                # long step; else its reaction waits (the diffusion steps go on)
+                U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
+                if U[self.iu, self.stim_node] != 0.0 or stim_on(t + 0.5 * h + lead) or stim_on(t - dt):
+                    cap[stim_block] = level[stim_block] = 1
+                flush = mult > 1 or end % every_murf == 0 or end == n_steps
+                due = np.ones(len(bounds), bool) if flush else \
+                    (end % level == 0) | (end - np.rint(pend_t0 / dt) > cap)
+                lazy[1] += len(bounds) - int(due.sum())
+                for i in np.flatnonzero(due):
+                    react_block(i, end * dt)
+                    level[i] = min(grow(int(level[i]), end), int(cap[i])) if cap[i] > 1 else 1
+            elif not strang:
+                U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
+                self._react(stepper, t / ft, h / ft, Y, P, U)
             elif not half_done:
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.25 * dt) else 0.0
                 self._react(stepper, t / ft, 0.5 * dt / ft, Y, P, U)
             c1 = clock()
             timing["reaction"] += c1 - c0
             smooth = self.theta < 1.0 and any(stim_on(t + f * dt) for f in (0.5, -0.5, -1.5, -2.5))
-            Y[self.iv] = self.diffusion_step(fV * Y[self.iv], phi, implicit_euler=smooth) / fV
+            Y[self.iv] = self.diffusion_step(fV * Y[self.iv], phi, implicit_euler=smooth, multiple=mult) / fV
             c2 = clock()
             timing["diffusion"] += c2 - c1
             # the sample for activation times: after the diffusion (Godunov: the end of the step;
@@ -604,7 +706,7 @@ class Fibre:
                 bad = int(np.argmax(~np.isfinite(Vd)))
                 raise IntegrationError(f"{k.name}: V became non-finite at t = {t + dt:.6g} ms, node {bad}")
             # activation bookkeeping
-            rate = (Vd - V_old) / dt
+            rate = (Vd - V_old) / h
             V_old = Vd
             live = ~done
             better = live & (rate > best_rate)
@@ -619,6 +721,13 @@ class Fibre:
             above = now_above
             prev_rate = rate
             np.maximum(peak, Vd, out=peak)
+            if adaptive:  # each block's longest step from its fastest node; the diffusion's from the fastest
+                fastest = np.maximum(np.maximum.reduceat(np.abs(rate), starts), 1e-300)
+                cap = level_arr[np.maximum(np.searchsorted(level_arr, dv_max / (dt * fastest), side="right") - 1, 0)]
+                mult = grow(mult, end) if cap.min() >= max_mult else 1
+            tick = end
+            step += 1
+            end_step = end
             if sync:
                 Vn = fV * Y[self.iv]
                 phi_n = self.extracellular_solve(Vn) if strang else phi
@@ -632,8 +741,8 @@ class Fibre:
                 if probes:
                     probe_t.append(end * dt)
                     probe_V.append(Vn[probes].copy())
-            if progress and (step + 1) % max(n_steps // 50, 1) == 0:
-                print(f"\r{k.name} fibre: t = {(step + 1) * dt:.2f} / {duration} ms", end="", file=sys.stderr, flush=True)
+            if progress and end_step % max(n_steps // 50, 1) == 0:
+                print(f"\r{k.name} fibre: t = {end_step * dt:.2f} / {duration} ms", end="", file=sys.stderr, flush=True)
         if progress:
             print(file=sys.stderr)
         # activation time: parabola through the rates at t_{k-1/2}, t_{k+1/2}, t_{k+3/2}
@@ -644,24 +753,35 @@ class Fibre:
         with np.errstate(divide="ignore", invalid="ignore"):
             shift = np.where(np.abs(denom) > 0, 0.5 * (r0 - r2) / denom, 0.0)
         shift = np.clip(shift, -0.5, 0.5)
-        has_nbrs = found & (best_k >= 1) & (best_k < n_steps - 1)
+        has_nbrs = found & (best_k >= 1) & (best_k < step - 1)
         shift = np.where(has_nbrs, shift, 0.0)
-        # sample k is at t_k = (k + 1) dt (Godunov) or about (k + 1/2) dt (Strang); rate k between samples k-1 and k
+        # sample k is at the end of step k (Godunov) or about its middle (Strang); rate k between samples k-1
+        # and k, i.e. at the middle of step k (Godunov)
         lag = 0.5 if strang else 0.0
-        act[found] = ((best_k[found] + 0.5 - lag) + shift[found]) * dt
+        st, sh = np.asarray(step_t), np.asarray(step_h)
+        bk = best_k[found]
+        act[found] = st[bk] + (0.5 - lag + shift[found]) * sh[bk]
         # nodes whose "max rate" never became an AP are not activated
         act[peak < activation_threshold] = np.nan
         stats = dict(timing)
         stats["wall_seconds"] = clock() - t_start
         stats["cpu_seconds"] = _time.process_time() - cpu_start
-        stats["steps"] = n_steps
-        if stepper is not None:
+        stats["steps"] = step
+        stats["long_steps"] = n_long
+        if adaptive:
+            stats["block_reactions"], stats["block_reactions_deferred"] = lazy
+            for st_ in steppers:
+                for key, v in st_.stats.items():
+                    stats[f"reaction_{key}"] = stats.get(f"reaction_{key}", 0) + v
+        elif stepper is not None:
             stats.update({f"reaction_{key}": v for key, v in stepper.stats.items()})
         settings = {"dt": dt, "splitting": self.splitting, "theta": self.theta, "coupling": self.coupling,
                     "reaction": self.reaction, "reaction_substeps": self.reaction_substeps,
                     "length": pr.length, "dx": pr.dx, "Am": pr.Am, "Cm_uF_per_mm2": self.Cm,
                     "sigma_i": pr.sigma_i, "sigma_e": pr.sigma_e, "stimulus_current": pr.stimulus_current,
-                    "stimulus_duration": pr.stimulus_duration, "duration": duration}
+                    "stimulus_duration": pr.stimulus_duration, "duration": duration, "adaptive": bool(adaptive)}
+        if adaptive:
+            settings.update(dt_max=max_mult * dt, dv_max=dv_max, lead=lead)
         return FibreResult(
             model=k.name, x=self.x, t=np.array(rec_t), V=np.array(rec_V), phi_e=np.array(rec_phi),
             t_murf=np.array(murf_t), murf={name: np.array([m[i] for m in murf]) for i, name in enumerate(self.roles.recorded)},

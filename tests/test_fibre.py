@@ -349,3 +349,23 @@ def test_converged_conduction_velocities_are_pinned_to_their_documented_digits(s
     r = simulate_fibre("shorten_fast", 24.0, dx=0.0625, dt=0.01, splitting=splitting, theta=theta,
                        coupling=coupling, dt_record=0.5)
     assert r.conduction_velocity(8.0, 24.0) == pytest.approx(cv, rel=3e-3)
+
+
+# -- multirate steps at rest (speed issue, item 1) ------------------------------------------------------
+
+def test_adaptive_steps_keep_the_murf_within_the_fixed_steps_accuracy():
+    """A centre-stimulated MURF (8 mm, two pulses 30 ms apart, 60 ms): with adaptive steps the A_1 and A_2
+    of every node every 1 ms stay within 0.5 % of their range of the fixed-step run, the CV within 0.5 %,
+    the recording grid is the same, and far fewer cell right-hand sides are evaluated."""
+    p = FibreParameters(length=8.0, dx=0.0625, stimulus_node="centre")
+    runs = {a: Fibre(FAST, p).run(60.0, firing_times=(0.5, 30.5), dt_record=1.0, adaptive=a) for a in (False, True)}
+    fixed, ad = runs[False], runs[True]
+    assert np.array_equal(fixed.t_murf, ad.t_murf) and np.array_equal(fixed.t, ad.t)
+    for name, a in fixed.murf.items():
+        assert np.max(np.abs(ad.murf[name] - a)) < 0.005 * (a.max() - a.min()), name
+    assert ad.conduction_velocity() == pytest.approx(fixed.conduction_velocity(), rel=0.005)
+    assert np.isfinite(ad.activation_time).all()
+    assert ad.stats["reaction_rhs_cells"] < 0.5 * fixed.stats["reaction_rhs_cells"]
+    assert ad.stats["long_steps"] > 0 and ad.stats["block_reactions_deferred"] > 0
+    with pytest.raises(ValueError, match="adaptive steps need Godunov"):
+        Fibre(FAST, p, splitting="strang").run(2.0, adaptive=True)

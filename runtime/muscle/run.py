@@ -46,6 +46,8 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     # fast_roles = { voltage = "membrane/V", stimulus = "membrane/i_stim", crossbridge_a1 = "xb/A_1",
     #                crossbridge_a2 = "xb/A_2" }   # a CellML file's roles (see docs/own_model.md)
     processes = 1              # worker processes for the MURFs
+    adaptive = false           # true: multirate fibre steps at rest (Fibre.run(adaptive=True); several times
+                               # faster, A_1/A_2 within 0.3 % of the fixed step's range; docs/fibre.md)
 
 Every value is checked (type, finite, range) and a bad one is refused with the file, the table and
 key and the reason.
@@ -76,7 +78,7 @@ _KEYS = {
     "mechanics": {"c1_MPa": float, "c2_MPa": float, "sigma_active_MPa": float, "sigma_passive_MPa": float,
                   "tol": float, "attachments": str},
     "murf": {"length_mm": float, "dx_mm": float, "dt_ms": float, "fast_model": str, "slow_model": str,
-             "fast_roles": dict, "slow_roles": dict, "processes": int},
+             "fast_roles": dict, "slow_roles": dict, "processes": int, "adaptive": bool},
 }
 
 
@@ -259,7 +261,7 @@ class SimulationConfig:
                 model = compile_in_child(model, f.get(f"{kind}_roles"), where=f"{self.source}: [murf] {kind}_model")
             models[kind] = model
         return MurfSettings(length=f.get("length_mm", 32.0), dx=f.get("dx_mm", 0.0625), dt=f.get("dt_ms", 0.01),
-                            fast_model=models["fast"], slow_model=models["slow"])
+                            fast_model=models["fast"], slow_model=models["slow"], adaptive=f.get("adaptive", False))
 
     def material(self):
         from ..mechanics import MuscleMaterial

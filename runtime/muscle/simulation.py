@@ -118,6 +118,7 @@ class MurfSettings:
     fast_model: str = "shorten_fast"
     slow_model: str = "shorten_slow"
     options: dict = field(default_factory=dict)  # more Fibre options (splitting, theta, coupling, reaction)
+    adaptive: bool = False  # multirate steps at rest (Fibre.run(adaptive=True)); off: the thesis' fixed dt
 
     def model(self, slow: bool) -> str:
         return self.slow_model if slow else self.fast_model
@@ -132,7 +133,7 @@ def _advance_murf(job):
     cpu0 = time.process_time()
     fibre = Fibre(model, FibreParameters(length=settings.length, dx=settings.dx, stimulus_node="centre"),
                   dt=settings.dt, **settings.options)
-    r = fibre.run(duration, firing_times=firing, dt_record=duration, dt_murf=1.0, y0=y0)
+    r = fibre.run(duration, firing_times=firing, dt_record=duration, dt_murf=1.0, y0=y0, adaptive=settings.adaptive)
     a1, a2 = (r.murf[n][1:] for n in fibre.roles.recorded[:2])
     return a1, a2, r.y_final, time.process_time() - cpu0
 
@@ -383,7 +384,7 @@ class WholeMuscle:
         mat = self.material
         return {"t_phys": self.t_phys, "duration": self.duration, "murf": {
             "length": self.murf.length, "dx": self.murf.dx, "dt": self.murf.dt, "fast_model": self.murf.fast_model,
-            "slow_model": self.murf.slow_model, "options": self.murf.options},
+            "slow_model": self.murf.slow_model, "options": self.murf.options, "adaptive": self.murf.adaptive},
             "material": {"c1": mat.c1, "c2": mat.c2, "sigma_active": mat.sigma_active,
                          "sigma_passive": mat.sigma_passive, "lambda_ofl": mat.lambda_ofl},
             "attachments": self.attachments,
