@@ -24,14 +24,19 @@ class Issue:
     line: int | None = None
 
     def __str__(self) -> str:
-        where = self.file or "<model>"
+        return self.describe()
+
+    def describe(self, omit_file: bool = False) -> str:
+        """``level: file:line: component 'c', variable 'v': message`` (``omit_file``: without the file,
+        where the summary above it names it already)."""
+        where = "" if omit_file else (self.file or "<model>")
         if self.line:
-            where += f":{self.line}"
+            where += f":{self.line}" if where else f"line {self.line}"
         if self.component:
-            where += f": component '{self.component}'"
+            where += f"{': ' if where else ''}component '{self.component}'"
         if self.variable:
             where += f", variable '{self.variable}'"
-        return f"{self.level}: {where}: {self.message}"
+        return f"{self.level}: {where}: {self.message}" if where else f"{self.level}: {self.message}"
 
 
 class CellMLError(CodegenError):
@@ -50,7 +55,9 @@ class CellMLError(CodegenError):
     def __init__(self, summary: str, issues: list[Issue] | tuple[Issue, ...] = ()):
         self.summary = summary
         self.issues = tuple(issues)
-        lines = [summary] + ["  " + str(i) for i in self.issues[:self.SHOWN]]
+        # an issue in the file the summary names is shown without the path again
+        lines = [summary] + ["  " + i.describe(omit_file=bool(i.file) and summary.startswith(f"{i.file}:"))
+                             for i in self.issues[:self.SHOWN]]
         if len(self.issues) > self.SHOWN:
             kinds: dict = {}
             for i in self.issues[self.SHOWN:]:

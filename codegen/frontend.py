@@ -22,7 +22,7 @@ from pathlib import Path
 import libcellml
 
 from .errors import CellMLError, Issue, UnsupportedModelError
-from .xmlscan import (CELLML_NAMESPACES, _namespace, _read_text, _xml_root, locate_math_issues, math_structure_issues,
+from .xmlscan import (CELLML_NAMESPACES, _namespace, _read_text, _xml_root, locate_issues, math_structure_issues,
                       number_range_issues, scan_imports)
 
 
@@ -171,7 +171,7 @@ def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
     issues = [i for i in _collect(parser, str(path)) if i.level != "message"]
     errors = [i for i in issues if i.level == "error"]
     if errors or model is None:
-        raise CellMLError(f"{path}: libcellml could not parse the model", errors)
+        raise CellMLError(f"{path}: libcellml could not parse the model", locate_issues(errors, text))
     if imported:
         importer = libcellml.Importer(False)
         importer.resolveImports(model, str(path.resolve().parent) + os.sep)
@@ -382,7 +382,7 @@ def _analyse_model(path, externals=(), strict=False, values=None, values_source=
     validator.validateModel(model)
     v_issues = _collect(validator, str(path))
     if any(i.level == "error" for i in v_issues):
-        v_issues = locate_math_issues(v_issues, read_model_text(path, strict)[0])
+        v_issues = locate_issues(v_issues, read_model_text(path, strict)[0])
     if not strict and any(i.level == "error" and "non-matching units" in i.message for i in v_issues):
         v_issues = _pass_unconverted(model, v_issues, validator, str(path))
     v_errors = [i for i in v_issues if i.level == "error"]

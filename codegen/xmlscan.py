@@ -183,6 +183,43 @@ def locate_math_issues(issues: list, text: str) -> list:
     return out
 
 
+def locate_element_issues(issues: list, text: str) -> list:
+    """Add the line of the named component (and variable) to issues that have none: libcellml names the
+    item an issue is about but not where it is in the file."""
+    import re
+
+    def line_of(pos):
+        return text.count("\n", 0, pos) + 1
+
+    out = []
+    for issue in issues:
+        line = None
+        if not issue.line and issue.component:
+            comp = re.search(r"<(?:\w+:)?component\b[^>]*\bname\s*=\s*[\"']" + re.escape(issue.component) + r"[\"']",
+                             text)
+            if comp is not None:
+                line = line_of(comp.start())
+                if issue.variable:
+                    close = re.compile(r"</(?:\w+:)?component\s*>").search(text, comp.end())
+                    stop = close.start() if close else len(text)
+                    var = re.compile(r"<(?:\w+:)?variable\b[^>]*\bname\s*=\s*[\"']" + re.escape(issue.variable)
+                                     + r"[\"']").search(text, comp.end(), stop)
+                    if var is not None:
+                        line = line_of(var.start())
+        out.append(Issue(issue.level, issue.message, issue.file, issue.component, issue.variable, line)
+                   if line else issue)
+    return out
+
+
+def locate_issues(issues: list, text: str) -> list:
+    """Lines for libcellml's issues: MathML elements (:func:`locate_math_issues`), then components and
+    variables (:func:`locate_element_issues`).  Locating is a courtesy: an issue not found stays as it is."""
+    try:
+        return locate_element_issues(locate_math_issues(issues, text), text)
+    except Exception:  # noqa: BLE001
+        return issues
+
+
 def math_structure_issues(text: str, file: str) -> list:
     """Top-level children of <math> that are not equations (``<apply><eq/>...``).
 

@@ -154,3 +154,21 @@ def test_fuzzed_front_end_raises_only_our_errors(tmp_path, text):
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
+
+
+def test_a_parser_error_names_the_line_and_the_path_once(tmp_path):
+    """libcellml names the variable of a parse error but not its line: the message gives it, and the path
+    stands once, in the summary."""
+    from myoforge.codegen.pipeline import describe
+
+    text = (Path(__file__).parent / "models" / "hh_axon.cellml").read_text()
+    bad = tmp_path / "bad.cellml"
+    bad.write_text(text.replace('<variable name="start" units="ms" initial_value="10"/>',
+                                '<variable name="start" units="ms" initial_value="10" bogus="1"/>'))
+    line = next(i for i, l in enumerate(bad.read_text().splitlines(), 1) if "bogus" in l)
+    with pytest.raises(CellMLError) as info:
+        describe(bad)
+    message = str(info.value)
+    assert f"line {line}: component 'stimulus', variable 'start'" in message and "bogus" in message
+    assert message.count(str(bad)) == 1
+    assert info.value.issues[0].line == line
