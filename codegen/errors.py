@@ -68,9 +68,6 @@ class CellMLError(CodegenError):
                          + "; ".join(f"{n} x '{k}...'" for k, n in common))
         super().__init__("\n".join(lines))
 
-    def __reduce__(self):  # pickled with its issues (from the front end's child process)
-        return (self.__class__, (self.summary, self.issues))
-
 
 class UnsupportedModelError(CellMLError):
     """The model is valid CellML but of a kind this generator does not handle.

@@ -327,76 +327,6 @@ def run_guarded(work, path, what: str = "libcellml") -> None:
         "and please report the file to libcellml")
 
 
-_NOT_SENT = object()
-
-
-def run_in_child(work, path, what: str = "libcellml"):
-    """``work(stage)`` in a forked child whose result comes back pickled: the libcellml stages run once, and a
-    crash inside them cannot take the caller down (the child's death becomes a :class:`CellMLError`, as in
-    :func:`run_guarded`).  An exception the child raises is raised here.  A result that cannot be pickled
-    (an NLA model's solver classes are made at run time) is computed again here, where the child has shown
-    that it does not crash.  ``MYOFORGE_NO_CRASH_GUARD=1`` or no ``fork``: ``work`` runs in this process."""
-    if os.environ.get("MYOFORGE_NO_CRASH_GUARD") == "1" or not hasattr(os, "fork"):
-        return work(lambda name: None)
-    import pickle
-    import tempfile
-
-    r, w = os.pipe()
-    with tempfile.TemporaryFile() as err, tempfile.TemporaryFile() as box:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        pid = os.fork()
-        if pid == 0:  # the child: no return from here
-            code = 0
-            try:
-                import faulthandler
-
-                faulthandler.disable()
-                os.close(r)
-                os.dup2(err.fileno(), 2)
-                os.environ["MYOFORGE_NO_CRASH_GUARD"] = "1"  # this process is the guard
-                global _child_stage
-                _child_stage = lambda name: os.write(w, (name + "\n").encode())  # noqa: E731
-                try:
-                    payload = ("ok", work(_child_stage))
-                except Exception as exc:  # noqa: BLE001 - sent to the parent, raised there
-                    payload = ("raised", exc)
-                try:
-                    data = pickle.dumps(payload)
-                except Exception:  # noqa: BLE001 - not picklable: the parent computes it again
-                    data = pickle.dumps(("again", None))
-                box.write(data)
-                box.flush()
-            except BaseException:  # noqa: BLE001
-                code = 1
-            os._exit(code)
-        os.close(w)
-        with os.fdopen(r, "rb") as pipe:
-            stages = pipe.read().decode(errors="replace").split()
-        _, status = os.waitpid(pid, 0)
-        if os.WIFSIGNALED(status):
-            err.seek(0)
-            said = [ln.strip() for ln in err.read().decode(errors="replace").splitlines() if ln.strip()]
-            stage = stages[-1] if stages else "parse"
-            last = f"; it said: {' / '.join(said[-2:])[:300]}" if said else ""
-            raise CellMLError(
-                f"{path}: {what} crashed (it died by {_signal_name(os.WTERMSIG(status))}) in its {stage} stage"
-                f"{last}. myoforge ran that stage in a child process, so only the child died. The file is "
-                "malformed in a way libcellml does not check; check the equations of that stage (--strict shows "
-                "the file as it stands), and please report the file to libcellml")
-        box.seek(0)
-        data = box.read()
-    kind, value = pickle.loads(data) if data else ("again", None)
-    if kind == "ok":
-        return value
-    if kind == "raised":
-        raise value
-    return work(lambda name: None)
-
-
-_child_stage = None  # in a run_in_child child: reports the libcellml stage reached
-
-
 MISSING_VALUES = ("refuse", "zero")
 
 
@@ -439,8 +369,6 @@ def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bo
     ``strict`` turns the lenient repairs off; ``values`` (``{component/variable:
     number}``, e.g. from a parameter file) sets initial values before analysis.
     The libcellml stages run in a child process first (:func:`run_guarded`)."""
-    if _child_stage is not None:  # inside run_in_child: the child is the guard, and reports the stages
-        return _analyse_model(path, externals, strict, values, values_source, _child_stage)
     run_guarded(lambda stage: _analyse_model(path, externals, strict, values, values_source, stage), path)
     return _analyse_model(path, externals, strict, values, values_source)
 

@@ -178,14 +178,8 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     timings: dict = {}
     t0 = time.perf_counter()
     values, source = values_for(path, strict, parameter_file, missing_values)
-    from .frontend import run_in_child
-
-    # libcellml (parse, validate, analyse) and the lift run once, in a child process that returns the IR:
-    # a crash inside libcellml ends only the child (frontend.run_in_child)
-    sources = role_sources(roles, parameter_file)
-    ir = run_in_child(lambda stage: lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs),
-                                               strict=strict, values=values, values_source=source, roles=sources),
-                      path)
+    ir = lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs), strict=strict,
+                    values=values, values_source=source, roles=role_sources(roles, parameter_file))
     timings["parse+analyse+lift"] = time.perf_counter() - t0
     ir = run_passes(ir, tuple(passes), timings)
     mod = module_name or module_name_for(Path(path).stem)
