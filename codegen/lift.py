@@ -564,9 +564,9 @@ def _role_table(analysed, resolved, meta, voi, states, params, inputs, constants
         if rt is not None:
             table["time"] = {"name": voi.qname, "given": voi.qname, "kind": "voi", "units": voi.units,
                              "runtime_units": rt, "factor": factor, "source": "the variable of integration"}
+    free = _state_free(assignments, states)
     pools = {"voltage": [v.qname for v in states],
-             "stimulus": [v.qname for v in inputs] + [meta[s].qname for s, _ in assignments
-                                                      if s in _state_free(assignments, states)],
+             "stimulus": [v.qname for v in inputs] + [meta[s].qname for s, _ in assignments if s in free],
              "capacitance": [v.qname for v in params] + [meta[s].qname for s in constants]}
     missing = {role: candidates(analysed, role, pool)[:20] for role, pool in pools.items() if role not in table}
     return table, missing
