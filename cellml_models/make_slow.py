@@ -1,17 +1,20 @@
-"""Make ``shorten_slow.cellml`` from ``shorten_fast.cellml``: slow-twitch parameters and rest state.
+"""Make ``shorten_slow.cellml`` from ``shorten_fast.cellml``: the slow-twitch parameters.
 
-    python3 cellml_models/make_slow.py        (needs myoforge installed, for the rest state)
+    python3 cellml_models/make_slow.py                (the bundled file)
+    python3 cellml_models/make_slow.py --rest-state   (a variant: the slow model's own rest state;
+                                                       needs myoforge installed)
 
-1. Every parameter in SLOW below (the slow column of thesis Tables A.1-A.3;
-   sources and ambiguities in ``shorten_slow_parameters.md``) replaces the
-   fast file's ``initial_value``.  The model is renamed Slow_Twitch.  Nothing else in the mathematics changes.
-2. The rest state: the slow model is integrated with the stimulus off
-   (``I_HH = 0``) and the six ion concentrations held at the file's values
-   (with them free, Shorten's model has no rest state: it drifts on a ~100 s
-   scale, the fast model too; see shorten_slow_parameters.md) until every
-   other rate is below 1e-8 of its state's magnitude per ms; that state
-   becomes the file's initial values.
-   It is computed here once and stored in the file, not at run time.
+1. Every parameter in SLOW below (the slow column of thesis Tables A.1-A.3,
+   plus G_K, whose row the extraction lost; sources and ambiguities in
+   ``shorten_slow_parameters.md``) replaces the fast file's ``initial_value``.
+   The model is renamed Slow_Twitch.  Nothing else in the mathematics changes.
+2. The initial state is the fast file's, with Na_t = 132 mM, as in the
+   slow-twitch file of the model's CellML author (J. Davidson 2014; see
+   shorten_slow_parameters.md, "Initial values", for why this and not the
+   slow model's own rest state).  ``--rest-state`` writes the other choice:
+   the slow model integrated with the stimulus off and the six ion
+   concentrations held until every other rate is below 1e-8 of its state's
+   magnitude per ms.
 """
 from __future__ import annotations
 
@@ -37,6 +40,8 @@ SLOW = {
     ("wal_environment", "V_S_inf"): "-68",
     ("wal_environment", "A_S_inf"): "7.1",
     ("wal_environment", "g_Cl_bar"): "3.275",
+    ("wal_environment", "G_K"): "1.85",          # no row in the extracted Table A.1; the author's file
+    ("wal_environment", "Na_t"): "132",          # an initial value; the author's file
     ("wal_environment", "g_K_bar"): "10.8",
     ("wal_environment", "g_Na_bar"): "134",
     ("wal_environment", "J_NaK_bar"): "0.0001656",
@@ -61,9 +66,9 @@ HEADER = """<!--
   Shorten et al. 2007 skeletal muscle model, SLOW-TWITCH variant, made by
   myoforge's cellml_models/make_slow.py from shorten_fast.cellml (the Physiome
   Model Repository's Fast_Twitch encoding by J. Davidson and C. Lloyd, CC BY 3.0).
-  Changed: the slow-twitch parameter values of thesis Tables A.1-A.3 (see
-  shorten_slow_parameters.md) and the states' initial values (the slow model's
-  own rest state).  The mathematics is otherwise unchanged.
+  Changed: the slow-twitch parameter values of thesis Tables A.1-A.3 and G_K,
+  and the initial value of Na_t, as in J. Davidson's 2014 slow-twitch file (see
+  shorten_slow_parameters.md).  The mathematics is otherwise unchanged.
 -->
 """
 
@@ -143,15 +148,25 @@ def rest_state(path: Path):
     return kernel, y, rel
 
 
-def main():
+def main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rest-state", action="store_true",
+                    help="store the slow model's own rest state (ions held) as its initial values")
+    ap.add_argument("--out", type=Path, default=SLOW_FILE)
+    args = ap.parse_args(argv)
     text = with_parameters()
-    SLOW_FILE.write_text(text)
-    kernel, y, rel = rest_state(SLOW_FILE)
+    args.out.write_text(text)
+    if not args.rest_state:
+        print(f"wrote {args.out}")
+        return 0
+    kernel, y, rel = rest_state(args.out)
     for name, value in zip(kernel.state_names, y):
         comp, var = name.rsplit("/", 1)
         text = set_initial_value(text, comp, var, repr(float(value)))
-    SLOW_FILE.write_text(text)
-    print(f"wrote {SLOW_FILE}; rest state residual max |dy/dt|/|y| = {rel:.3g} per ms")
+    args.out.write_text(text)
+    print(f"wrote {args.out}; rest state residual max |dy/dt|/|y| = {rel:.3g} per ms")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,17 @@
 """The bundled slow-twitch variant (cellml_models/make_slow.py, shorten_slow_parameters.md)."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from myoforge.runtime import Kernel, PulseTrain, simulate
 
-IONS = {"wal_environment/K_i", "wal_environment/K_e", "wal_environment/K_t",
-        "wal_environment/Na_i", "wal_environment/Na_e", "wal_environment/Na_t"}
+ROOT = Path(__file__).resolve().parent.parent
+BUNDLED = ROOT / "cellml_models" / "shorten_slow.cellml"
+DAVIDSON = ROOT.parent / "shared" / "cellml" / "shorten_2007_slow_twitch_davidson_2014.cellml"
 
 
 @pytest.fixture(scope="module")
@@ -24,13 +30,46 @@ def test_bundled_and_slow_capacitance(slow):
     assert slow.parameters()[slow.parameter_index("wal_environment/C_m")] == 0.58
 
 
-def test_initial_state_is_at_rest(slow):
-    """Every state but the (held) ion concentrations is stationary at the stored initial state."""
-    y = slow.initial_state()
-    f = slow.module.rhs(0.0, y, slow.parameters(), np.zeros(1))
-    rel = np.abs(f) / np.maximum(np.abs(y), 1e-6)
-    moving = {n: r for n, r in zip(slow.state_names, rel) if n not in IONS and r > 1e-8}
-    assert not moving, moving
+def _initial_values(path: Path) -> dict:
+    """(component, variable) -> float, for every variable with an initial_value outside comments."""
+    text = re.sub(r"<!--.*?-->", "", path.read_text(), flags=re.S)
+    out = {}
+    for comp in re.finditer(r'<component\b[^>]*\bname="([^"]+)"[^>]*>(.*?)</component>', text, flags=re.S):
+        for var in re.finditer(r"<variable\b([^>]*)/?>", comp.group(2)):
+            attrs = dict(re.findall(r'(\w+)="([^"]*)"', var.group(1)))
+            if "initial_value" in attrs:
+                out[(comp.group(1), attrs["name"])] = float(attrs["initial_value"])
+    return out
+
+
+# Variables of the author's 2014 file's later strain-dependent crossbridge edits, which the thesis'
+# (and the fast file's) Razumova component does not have, and T_tot, which it renames T_tot_0.
+AUTHOR_ONLY = {"x_0", "x_1", "x_2", "eta", "zeta", "dummy", "L_S", "L_S_0", "T_tot_0"}
+OURS_ONLY = {"L_x", "T_tot"}
+
+
+def test_values_are_the_cellml_authors_slow_twitch_file():
+    """Every parameter and initial value equals J. Davidson's 2014 slow-twitch file (the independent
+    reference: ../shared/cellml, not used by make_slow.py), apart from that file's later
+    crossbridge-strain edits."""
+    if not DAVIDSON.exists():
+        pytest.skip(f"{DAVIDSON} not found")
+    ours = _initial_values(BUNDLED)
+    theirs = _initial_values(DAVIDSON)
+    assert {k for k in set(theirs) - set(ours) if k[1] not in AUTHOR_ONLY} == {("wal_environment", "I_HH")}
+    assert {k for k in set(ours) - set(theirs) if k[1] not in OURS_ONLY} == set()
+    # rtol 1e-7: the author's file writes tau_K2 = tau_Na2 = 350 * 0.2 / 0.00174 to 8 digits (40229.885)
+    differ = {k: (ours[k], theirs[k]) for k in set(ours) & set(theirs)
+              if not np.isclose(ours[k], theirs[k], rtol=1e-7, atol=0.0)}
+    assert not differ, differ
+    assert ours[("razumova", "T_tot")] == theirs[("razumova", "T_tot_0")]
+
+
+def test_make_slow_reproduces_the_bundled_file(tmp_path):
+    out = tmp_path / "slow.cellml"
+    subprocess.run([sys.executable, str(BUNDLED.parent / "make_slow.py"), "--out", str(out)], check=True,
+                   capture_output=True)
+    assert out.read_text() == BUNDLED.read_text()
 
 
 def test_slow_fires_nine_aps(slow):
@@ -39,13 +78,18 @@ def test_slow_fires_nine_aps(slow):
     assert np.count_nonzero((v[1:] > 0) & (v[:-1] <= 0)) == 9
 
 
-def test_crossbridge_ranges_at_40hz_match_thesis_figure(slow, fast):
-    """Thesis Fig. 3.3: at 40 Hz A_1/A_2 stay within 0-2 uM for fast and 0-9 uM for slow,
-    with slow well above fast."""
+def test_crossbridge_ranges_and_fatigue_at_40hz_match_thesis_figures(slow, fast):
+    """Thesis Figs. 3.1-3.3: at 40 Hz A_1/A_2 stay within 0-2 uM for fast and 0-9 uM for slow, with
+    slow well above fast; and the fast fibre fatigues (its A_2 falls well below its peak within 1 s of
+    tetanic stimulation), the slow one does not."""
     train = {"wal_environment/I_HH": PulseTrain(150.0, 0.5, 25.0, 0.0, count=40)}
-    peaks = {}
+    peaks, kept = {}, {}
     for name, k in (("fast", fast), ("slow", slow)):
         r = simulate(k, 1000.0, dt_out=0.05, inputs=train)
         peaks[name] = max(r["razumova/A_1"].max(), r["razumova/A_2"].max())
+        a2 = r["razumova/A_2"]
+        kept[name] = a2[-1] / a2.max()
     assert 1.0 < peaks["fast"] <= 2.0
-    assert 4.0 < peaks["slow"] <= 9.0
+    assert 6.0 < peaks["slow"] <= 9.0
+    assert kept["fast"] < 0.5, kept   # 0.34 here
+    assert kept["slow"] > 0.9, kept   # 0.99 here
