@@ -335,11 +335,12 @@ def load_configuration(path):
 
 
 def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = False, processes: int | None = None,
-                    mpi: bool = False):
+                    mpi: bool = False, murf_cache=None):
     """Run the configuration and write the run folder; returns (MuscleResult, {what: path}).
 
     ``mpi``: the MURFs over the MPI ranks of ``mpiexec -n N`` (mpi4py, ``pip install myoforge[mpi]``);
-    rank 0 does the rest and writes the folder, the other ranks return (None, {})."""
+    rank 0 does the rest and writes the folder, the other ranks return (None, {}).
+    ``murf_cache``: a folder of MURF intervals (:class:`.simulation.MurfCache`) shared between runs."""
     from ..io import atomic_write
     from .force import plot_force, write_force_csv
     from .simulation import WholeMuscle
@@ -364,7 +365,7 @@ def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = Fals
     wm = WholeMuscle(structure, scfg.trains(len(structure.units)), murf=scfg.murf_settings(),
                      material=scfg.material(), t_phys=scfg.t_phys(), duration=scfg.duration(),
                      processes=processes or scfg.murf.get("processes", 1), tol=scfg.mechanics.get("tol", 1e-8),
-                     mpi=mpi, attachments=scfg.mechanics.get("attachments", "ends"))
+                     mpi=mpi, attachments=scfg.mechanics.get("attachments", "ends"), murf_cache=murf_cache)
     every = scfg.protocol.get("vtu_every_ms", 10.0)
     series = ParaViewSeries(out / "series", wm, structure.fibres, every) if rank == 0 and every > 0 else None
     t1 = time.perf_counter()

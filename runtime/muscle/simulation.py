@@ -138,10 +138,86 @@ def _advance_murf(job):
     return a1, a2, r.y_final, time.process_time() - cpu0
 
 
-class MurfPool:
-    """One MURF per motor unit with its state between intervals, run over worker processes."""
+def _file_digest(path) -> str:
+    import hashlib
 
-    def __init__(self, slow: np.ndarray, settings: MurfSettings, processes: int = 1):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def murf_origin(settings: MurfSettings, slow: bool) -> str:
+    """The key of a MURF that has not run yet: everything its result depends on apart from its firing
+    history.  The compiled model's module file, the fibre code (``fibre.py`` and the batch solver) and
+    the settings, hashed; a change of any of these gives new keys (and a cold :class:`MurfCache`)."""
+    import hashlib
+
+    from .. import _batch, fibre
+    from ..kernels import Kernel
+
+    module = Kernel(settings.model(slow)).module
+    parts = {"model": _file_digest(module.__file__), "fibre": _file_digest(fibre.__file__),
+             "batch": _file_digest(_batch.__file__),
+             "settings": [settings.length, settings.dx, settings.dt, sorted(settings.options.items()),
+                          settings.adaptive]}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=repr).encode()).hexdigest()
+
+
+def murf_key(previous: str, t0: float, t1: float, spikes) -> str:
+    """The key of a MURF after the interval [t0, t1): the key before it (its state at t0) and the pulses
+    it is given.  Two MURFs with one key have the same state at t1, bit for bit."""
+    import hashlib
+
+    h = hashlib.sha256(previous.encode())
+    h.update(np.array([t0, t1], dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(spikes, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+class MurfCache:
+    """MURF intervals on disk by :func:`murf_key`: A_1, A_2 (ms, nodes) and the final state.
+
+    Runs that give a fibre type the same firing history (the runs of one experiment that differ only in
+    the mesh, the fibres or the mechanics; every unit of an FES run recruited in the same interval) read
+    it instead of running the MURF again.  Each entry is written atomically, so an interrupted run leaves
+    whole entries only; a reader that finds a damaged one runs the MURF again."""
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def _path(self, key: str) -> Path:
+        return self.folder / key[:2] / f"{key}.npz"
+
+    def get(self, key: str):
+        path = self._path(key)
+        if not path.exists():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return z["A1"].copy(), z["A2"].copy(), z["state"].copy(), 0.0
+        except (OSError, ValueError, KeyError):
+            return None
+
+    def put(self, key: str, result):
+        from ..io import atomic_write
+
+        path = self._path(key)
+        path.parent.mkdir(exist_ok=True)
+        a1, a2, state = result[:3]
+        atomic_write(path, lambda f: np.savez(f, A1=a1, A2=a2, state=state))
+
+
+class MurfPool:
+    """One MURF per motor unit with its state between intervals, run over worker processes.
+
+    MURFs with the same key (:func:`murf_key`: same fibre type, same firing history) are run once per
+    interval and shared: the units not yet recruited, and FES units recruited together, fire alike.
+    ``cache``: a :class:`MurfCache` folder, read before and written after running a MURF."""
+
+    def __init__(self, slow: np.ndarray, settings: MurfSettings, processes: int = 1, cache=None):
         self.slow = np.asarray(slow, dtype=bool)
         self.settings = settings
         self.processes = max(1, int(processes))
@@ -149,14 +225,13 @@ class MurfPool:
         self.x = settings.node_positions()
         self._pool = None
         self.cpu_seconds = 0.0
+        self.cache = MurfCache(cache) if cache is not None else None
+        self.keys = None  # per unit: murf_key of its state (None until the first interval)
+        self.counts = {"run": 0, "shared": 0, "from_cache": 0}
 
-    def _executor(self):
-        if self._pool is None:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            self._pool = ProcessPoolExecutor(self.processes, mp_context=mp.get_context("spawn"))
-        return self._pool
+    def _origin_keys(self):
+        origins = {slow: murf_origin(self.settings, slow) for slow in set(map(bool, self.slow))}
+        return [origins[bool(s)] for s in self.slow]
 
     def advance(self, t0: float, t1: float, spikes: list, progress=None):
         """Continue every MURF over [t0, t1); ``spikes[u]`` are unit u's firing times (ms, absolute).
@@ -168,36 +243,66 @@ class MurfPool:
 
         duration = t1 - t0
         width = self.settings.options.get("stimulus_duration", FibreParameters().stimulus_duration)
-        jobs = []
+        if self.keys is None:
+            self.keys = self._origin_keys()
+        keys, first, jobs, owners = [], {}, [], []
         for u in range(len(self.slow)):
             # a pulse that began before t0 may still be on: pass it, relative to t0
             rel = np.asarray(spikes[u], dtype=float) - t0
-            jobs.append((self.settings.model(self.slow[u]), self.settings, self.states[u],
-                         rel[rel > -width], duration))
-        if self.processes == 1 or len(jobs) == 1:
-            results = []
-            for i, j in enumerate(jobs):
-                results.append(_advance_murf(j))
+            rel = rel[rel > -width]
+            key = murf_key(self.keys[u], t0, t1, rel)
+            keys.append(key)
+            if key in first:
+                continue
+            first[key] = u
+            owners.append(u)
+            jobs.append((self.settings.model(self.slow[u]), self.settings, self.states[u], rel, duration))
+        found = {}
+        if self.cache is not None:
+            for u in owners:
+                hit = self.cache.get(keys[u])
+                if hit is not None:
+                    found[keys[u]] = hit
+        todo = [(u, j) for u, j in zip(owners, jobs) if keys[u] not in found]
+        done = {}
+        if self.processes == 1 or len(todo) <= 1:
+            for i, (u, j) in enumerate(todo):
+                done[keys[u]] = _advance_murf(j)
                 if progress:
-                    progress(i + 1, len(jobs))
+                    progress(i + 1, len(todo))
         else:
-            futures = [self._executor().submit(_advance_murf, j) for j in jobs]
-            results = []
+            futures = [(u, self._executor().submit(_advance_murf, j)) for u, j in todo]
             try:
-                for i, f in enumerate(futures):
-                    results.append(f.result())
+                for i, (u, f) in enumerate(futures):
+                    done[keys[u]] = f.result()
                     if progress:
-                        progress(i + 1, len(jobs))
+                        progress(i + 1, len(todo))
             except BrokenProcessPool:
                 self.close()
                 raise IntegrationError(f"a MURF worker process died (killed, or out of memory) in the interval "
-                                       f"[{t0:g}, {t1:g}) ms while MURF {len(results)} (motor unit "
-                                       f"{len(results) + 1}) or a later one ran") from None
-        A1 = np.stack([r[0] for r in results])
-        A2 = np.stack([r[1] for r in results])
-        self.states = [r[2] for r in results]
-        self.cpu_seconds += sum(r[3] for r in results)
+                                       f"[{t0:g}, {t1:g}) ms while MURF {len(done)} (motor unit "
+                                       f"{todo[len(done)][0] + 1}) or a later one ran") from None
+        if self.cache is not None:
+            for key, r in done.items():
+                self.cache.put(key, r)
+        results = {**found, **done}
+        A1 = np.stack([results[k][0] for k in keys])
+        A2 = np.stack([results[k][1] for k in keys])
+        self.states = [results[k][2] for k in keys]
+        self.keys = keys
+        self.cpu_seconds += sum(r[3] for r in done.values())
+        self.counts["run"] += len(done)
+        self.counts["from_cache"] += len(found)
+        self.counts["shared"] += len(keys) - len(first)
         return A1, A2
+
+    def _executor(self):
+        if self._pool is None:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(self.processes, mp_context=mp.get_context("spawn"))
+        return self._pool
 
     def close(self):
         if self._pool is not None:
@@ -275,7 +380,7 @@ class WholeMuscle:
     def __init__(self, structure: MuscleStructure, trains: FiringTrains, *, murf: MurfSettings | None = None,
                  material: MuscleMaterial | None = None, t_phys: float = 100.0, duration: float = 500.0,
                  dt_mech: float = 1.0, processes: int = 1, tol: float = 1e-8, maxima: dict | None = None,
-                 mpi: bool = False, attachments: str = "ends"):
+                 mpi: bool = False, attachments: str = "ends", murf_cache=None):
         from ..cell import _check_number
 
         _check_number("t_phys", t_phys, positive=True)
@@ -312,7 +417,10 @@ class WholeMuscle:
         held = np.unique(np.concatenate(held))
         self.fixed = [(held, c, 0.0) for c in range(3)]
         self.distal = np.unique(np.concatenate(tendon))
-        self.pool = MpiMurfPool(units.slow, self.murf) if mpi else MurfPool(units.slow, self.murf, processes)
+        if mpi and murf_cache is not None:
+            raise ValueError("a MURF cache is not available with MPI ranks (--mpi); use worker processes")
+        self.pool = MpiMurfPool(units.slow, self.murf) if mpi else \
+            MurfPool(units.slow, self.murf, processes, cache=murf_cache)
         self.rank = self.pool.rank if mpi else 0
         self.map = ActivationMap.build(structure.fibres, units.fibre_unit, len(units), self.pool.x,
                                        len(mm.mesh.elements))
@@ -350,7 +458,7 @@ class WholeMuscle:
 
         states = np.stack(self.pool.states)
         meta = json.dumps({"interval": k, "trains": self.trains.state(), "rows": rows,
-                           "settings": self.settings()})
+                           "settings": self.settings(), "murf_keys": getattr(self.pool, "keys", None)})
         atomic_write(self._checkpoint_path(folder),
                      lambda f: np.savez(f, u=u, p=p, murf_states=states, meta=np.array(meta)))
 
@@ -363,6 +471,12 @@ class WholeMuscle:
                                  "--resume")
             u, p, states = z["u"].copy(), z["p"].copy(), z["murf_states"].copy()
         self.pool.states = [states[i] for i in range(len(states))]
+        self.pool.keys = meta.get("murf_keys")
+        if self.pool.keys is None and meta["interval"] > 0 and not isinstance(self.pool, MpiMurfPool):
+            # a checkpoint without keys: the MURFs' histories are unknown, so none may be shared or cached
+            import uuid
+
+            self.pool.keys = [uuid.uuid4().hex for _ in states]
         self.trains.restore(meta["trains"])
         return meta["interval"], u, p, meta["rows"]
 
@@ -456,6 +570,8 @@ class WholeMuscle:
             if show:
                 print(file=sys.stderr)
         timing["murfs_cpu"] = self.pool.cpu_seconds
+        if getattr(self.pool, "counts", None) is not None and not isinstance(self.pool, MpiMurfPool):
+            timing["murf_intervals"] = dict(self.pool.counts)
         arr = np.array(rows, dtype=float).reshape(-1, 5)
         return MuscleResult(t=arr[:, 0], force=arr[:, 1:4], fibre_sum=arr[:, 4],
                             spikes=[list(s) for s in self.trains.spikes], slow=self.pool.slow.copy(),

@@ -8,7 +8,7 @@
                             [--firing-times T1,T2,...] [--split godunov|strang] [--save out.npz] [--plot out.png]
     myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
     myoforge build-muscle CONFIG.toml --out DIR [--plot-units 1,5,10]
-    myoforge simulate-muscle CONFIG.toml --out DIR [--resume] [--processes N]   (mpiexec -n N ... --mpi)
+    myoforge simulate-muscle CONFIG.toml --out DIR [--resume] [--processes N] [--murf-cache DIR]   (mpiexec -n N ... --mpi)
     myoforge compare-force A.csv B.csv
     myoforge cache info | clean [--all]
 
@@ -327,7 +327,7 @@ def _cmd_simulate_muscle(args):
     from myoforge.runtime.muscle.run import simulate_muscle
 
     result, paths = simulate_muscle(args.config, args.out, resume=args.resume, progress=True,
-                                    processes=args.processes, mpi=args.mpi)
+                                    processes=args.processes, mpi=args.mpi, murf_cache=args.murf_cache)
     if result is None:  # an MPI rank other than 0: rank 0 reports
         return 0
     from myoforge.runtime.muscle.force import polyfit6
@@ -339,6 +339,10 @@ def _cmd_simulate_muscle(args):
           f"{result.t[int(np.argmax(m))]:g} ms, final {m[-1]:.4g} N; 6th-order fit R^2 = {r2:.4f}")
     print(f"time: MURFs {t['murfs_wall']:.1f} s wall ({t['murfs_cpu']:.1f} s CPU), mapping {t['mapping']:.2f} s, "
           f"mechanics {t['mechanics']:.1f} s ({t['newton_iterations']} Newton iterations)")
+    if "murf_intervals" in t:
+        c = t["murf_intervals"]
+        print(f"MURF intervals: {c['run']} run, {c['shared']} shared with a unit of the same firing history, "
+              f"{c['from_cache']} from the MURF cache")
     if result.beyond_murf:
         print(f"note: {result.beyond_murf} grid points lie farther from their junction than half the MURF's length; "
               "they take the MURF's end value ([murf] length_mm)")
@@ -470,6 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="worker processes for the MURFs (default: [murf] processes, else 1)")
     s.add_argument("--mpi", action="store_true",
                    help="MURFs over the MPI ranks of mpiexec -n N (pip install 'myoforge[mpi]')")
+    s.add_argument("--murf-cache", default=None, metavar="DIR",
+                   help="read and write MURF intervals here, so that runs with the same firing histories "
+                        "(e.g. the same recruitment on another mesh) reuse them")
     s.set_defaults(func=_cmd_simulate_muscle)
 
     s = sub.add_parser("compare-force", help="R^2 of each trace's 6th-order fit and their RMS difference")

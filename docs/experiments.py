@@ -1,0 +1,67 @@
+"""The thesis' chapter-5 experiments on the whole-muscle simulation -> docs/experiments.md.
+
+    python3 docs/experiments.py                        # run what is not finished, then write the report
+    python3 docs/experiments.py --only 5.2.3 5.4       # some experiments
+    python3 docs/experiments.py --report-only          # the report from the runs there are
+    python3 docs/experiments.py --out runs/experiments --processes 2
+
+Each experiment is a file in docs/experiments/ (runtime/muscle/study.py describes the format); its runs
+go to OUT/<file name>/<run label>/seed<k>/ (the usual run folders: force.csv, force.png, run.json), and all
+experiments share one MURF cache, OUT/murf_cache, so that runs with the same firing histories (same unit
+count and recruitment, another mesh, fibre layout or territory density) reuse the MURFs.  Interrupted, the
+script resumes: finished runs are read, a run with a checkpoint continues from it.  The report compares each
+experiment with the thesis' figure and numbers (docs/experiments.md); figures go to docs/experiments/*.png.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+FOLDER = HERE / "experiments"
+ORDER = ["5_2_1_grid_spacing", "5_3_2_weighting", "5_3_3_density", "5_2_2_fibre_diameter", "5_3_1_fibre_type",
+         "5_2_3_motor_units", "5_4_fes_protocols", "5_3_5_inverse_recruitment", "5_3_4_constant_drive"]
+
+
+def studies():
+    from myoforge.runtime.muscle.study import load_study
+
+    return [load_study(FOLDER / f"{name}.toml") for name in ORDER]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="+", metavar="SECTION", help="experiments by section (5.2.3) or file name")
+    ap.add_argument("--out", type=Path, default=Path("runs/experiments"))
+    ap.add_argument("--processes", type=int, default=None, help="MURF worker processes (default: the base's 2)")
+    ap.add_argument("--report-only", action="store_true", help="run nothing; report what is finished")
+    ap.add_argument("--report", type=Path, default=HERE / "experiments.md")
+    args = ap.parse_args(argv)
+    from myoforge.runtime.muscle.study import run_study
+
+    from experiments_report import write_report
+
+    chosen = studies()
+    if args.only:
+        chosen = [s for s in chosen if s.section in args.only or s.slug in args.only]
+        if not chosen:
+            ap.error(f"no experiment matches {args.only}")
+    walls = {}
+    if not args.report_only:
+        for s in chosen:
+            t0 = time.perf_counter()
+            run_study(s, args.out / s.slug, murf_cache=args.out / "murf_cache", processes=args.processes)
+            walls[s.slug] = time.perf_counter() - t0
+            print(f"== {s.section} {s.title}: {walls[s.slug]:.0f} s", flush=True)
+    write_report(studies(), args.out, args.report, FOLDER)
+    print(f"wrote {args.report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(HERE))
+    sys.exit(main())
