@@ -33,6 +33,28 @@ def studies():
     return [load_study(FOLDER / f"{name}.toml") for name in ORDER]
 
 
+def design(study, out, processes=None):
+    """5.4, beyond the thesis: an FES table chosen interval by interval to follow Phys. Norm.
+    (runtime.muscle.study.design_fes) -> OUT/5_4_fes_protocols/design/design.json."""
+    import json
+
+    from myoforge.runtime.muscle.study import design_fes, read_record
+
+    phys = out / study.slug / next(r for r in study.runs if r.label == "Phys. Norm.").slug / f"seed{study.seeds[0]}"
+    if not (phys / "run.json").exists():
+        print("FES design: Phys. Norm. has not run; skipped")
+        return
+    target = read_record(phys)
+    base = study.configuration(next(r for r in study.runs if r.label == "Inv. Norm."), study.seeds[0])
+    t0 = time.perf_counter()
+    res = design_fes(base, target.t, target.force, out / study.slug / "design", murf_cache=out / "murf_cache",
+                     processes=processes)
+    info = {"table": res["table"], "rms_over_phys_peak": res["rms"], "candidates_run": res["candidates"],
+            "wall_s": time.perf_counter() - t0, "folder": str(res["folder"])}
+    (out / study.slug / "design" / "design.json").write_text(json.dumps(info, indent=2) + "\n")
+    print(f"FES design: {res['table']}, RMS {res['rms']:.4f} of Phys. Norm.'s peak", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", metavar="SECTION", help="experiments by section (5.2.3) or file name")
@@ -40,6 +62,7 @@ def main(argv=None):
     ap.add_argument("--processes", type=int, default=None, help="MURF worker processes (default: the base's 2)")
     ap.add_argument("--report-only", action="store_true", help="run nothing; report what is finished")
     ap.add_argument("--report", type=Path, default=HERE / "experiments.md")
+    ap.add_argument("--no-design", action="store_true", help="5.4 without the automatic FES design")
     args = ap.parse_args(argv)
     from myoforge.runtime.muscle.study import run_study
 
@@ -57,6 +80,8 @@ def main(argv=None):
             run_study(s, args.out / s.slug, murf_cache=args.out / "murf_cache", processes=args.processes)
             walls[s.slug] = time.perf_counter() - t0
             print(f"== {s.section} {s.title}: {walls[s.slug]:.0f} s", flush=True)
+            if s.section == "5.4" and not args.no_design:
+                design(s, args.out, args.processes)
     write_report(studies(), args.out, args.report, FOLDER)
     print(f"wrote {args.report}")
     return 0

@@ -132,8 +132,8 @@ def _s522(study, rec):
 def _s523(study, rec):
     from myoforge.runtime.muscle.study import inflection_times, mean_sd, r_squared
 
-    out = ["| units | R^2 per seed | R^2 mean ± sd | thesis R^2 | final force / 10 units' | sigmoid (fit's "
-           "inflection, convex to concave) |", "|---|---|---|---|---|---|"]
+    out = ["| units | R^2 per seed | R^2 mean ± sd | thesis R^2 | final force / 10 units' | fit turns from convex to "
+           "concave at, per seed |", "|---|---|---|---|---|---|"]
     ref = rec.get("10 units", {})
     means = []
     for run in study.runs:
@@ -146,9 +146,9 @@ def _s523(study, rec):
         infl = []
         for r in rs.values():
             ts = inflection_times(r.t, r.force)
-            infl.append(f"{ts[0]:.0f} ms" if ts else "none")
+            infl.append(" and ".join(f"{x:.0f}" for x in ts) if ts else "none")
         out.append(f"| {run.label} | {', '.join(f'{x:.4f}' for x in r2)} | {_ms(r2, 4)} | "
-                   f"{THESIS_R2['5.2.3'][run.label]} | {_ms(ratios)} | {', '.join(infl)} |")
+                   f"{THESIS_R2['5.2.3'][run.label]} | {_ms(ratios)} | {'; '.join(infl)} ms |")
     if len(means) == 3:
         out += ["", f"R^2 {'rises' if means[0] < means[1] < means[2] else 'does not rise monotonically'} with the "
                 f"number of units ({means[0]:.4f}, {means[1]:.4f}, {means[2]:.4f}; thesis 0.9884, 0.9967, 0.9972)."]
@@ -159,22 +159,28 @@ def _s531(study, rec):
     from myoforge.runtime.muscle.study import fluctuation
 
     get = {k: next(iter(v.values())) for k, v in rec.items() if v}
-    if len(get) < 3:
+    if not {"100 % fast", "100 % slow"} <= set(get):
         return []
-    fast, slow, norm = get["100 % fast"], get["100 % slow"], get["normal (70 % slow)"]
-    out = ["| muscle | initial N | peak N | final N | final / peak | ripple |", "|---|---|---|---|---|---|"]
-    for k, r in (("100 % fast", fast), ("100 % slow", slow), ("normal", norm)):
-        out.append(f"| {k} | {r.force[0]:.3f} | {r.force.max():.3f} | {r.force[-1]:.3f} | "
-                   f"{r.force[-1] / r.force.max():.3f} | {fluctuation(r.t, r.force):.4f} |")
+    fast, slow = get["100 % fast"], get["100 % slow"]
+    out = ["| muscle | final / peak | ripple | final between fast and slow | least-squares mix of the fast and "
+           "slow traces | residual RMS / mean force |", "|---|---|---|---|---|---|"]
     A = np.column_stack([fast.force, slow.force])
-    w, *_ = np.linalg.lstsq(A, norm.force, rcond=None)
-    resid = norm.force - A @ w
-    out += ["", f"- Least-squares mix: normal = {w[0]:.3f} x fast + {w[1]:.3f} x slow, residual RMS "
-            f"{np.sqrt(np.mean(resid ** 2)):.3f} N ({100 * np.sqrt(np.mean(resid ** 2)) / norm.force.mean():.1f} % of "
-            "the mean force).",
-            f"- Ends lowest: {'fast' if fast.force[-1] < min(slow.force[-1], norm.force[-1]) else 'not fast'}; most "
-            f"variable: {'fast' if fluctuation(fast.t, fast.force) > max(fluctuation(slow.t, slow.force), fluctuation(norm.t, norm.force)) else 'not fast'}; "
-            f"normal between the two at the end: {'yes' if min(fast.force[-1], slow.force[-1]) <= norm.force[-1] <= max(fast.force[-1], slow.force[-1]) else 'no'}."]
+    for label in ("100 % fast", "100 % slow", "normal (70 % slow)", "normal, no weighting"):
+        r = get.get(label)
+        if r is None:
+            continue
+        row = f"| {label} | {r.force[-1] / r.force.max():.3f} | {fluctuation(r.t, r.force):.4f} |"
+        if label.startswith("normal"):
+            w, *_ = np.linalg.lstsq(A, r.force, rcond=None)
+            res = np.sqrt(np.mean((r.force - A @ w) ** 2)) / r.force.mean()
+            between = min(fast.force[-1], slow.force[-1]) <= r.force[-1] <= max(fast.force[-1], slow.force[-1])
+            row += f" {'yes' if between else 'no'} | {w[0]:.3f} fast + {w[1]:.3f} slow | {100 * res:.1f} % |"
+        else:
+            row += " | | |"
+        out.append(row)
+    lowest = min(get, key=lambda k: get[k].force[-1])
+    out += ["", f"- Ends lowest: {lowest}; the fast muscle's final force is "
+            f"{100 * fast.force[-1] / slow.force[-1]:.1f} % of the slow muscle's."]
     return out
 
 
@@ -270,7 +276,6 @@ def _s535(study, rec):
             ia, ib = int(np.searchsorted(r.t, a)), int(np.searchsorted(r.t, b))
             return (f[ib] - f[ia]) / ((r.t[ib] - r.t[ia]) / 1000.0)
 
-        first = min((s[0] for s in (r.spikes or []) if s), default=None)
         out.append(f"| {run.label} | {onset_time(r.t, r.force):.0f} | {r_squared(r.t, r.force):.4f} | "
                    f"{fluctuation(r.t[m], r.force[m]):.4f} | {r.force[-1]:.3f} | {slope(200, 300):.2f} | "
                    f"{slope(300, 400):.2f} |")
@@ -297,6 +302,21 @@ def _s54(study, rec):
         out.append(f"| {label} | {np.sqrt(np.mean((r.force - phys.force) ** 2)) / scale:.4f} | "
                    f"{np.sqrt(np.mean((fitted(r.t, r.force) - fp) ** 2)) / scale:.4f} | "
                    f"{rms_difference(r.force, phys.force):.4f} | {th[0]} | {th[1]} |")
+    design = Path(phys.folder).parents[1] / "design" / "design.json"
+    if design.exists():
+        from myoforge.runtime.muscle.study import read_record
+
+        d = json.loads(design.read_text())
+        r = read_record(d["folder"])
+        out.append(f"| designed (below) | {np.sqrt(np.mean((r.force - phys.force) ** 2)) / scale:.4f} | "
+                   f"{np.sqrt(np.mean((fitted(r.t, r.force) - fp) ** 2)) / scale:.4f} | "
+                   f"{rms_difference(r.force, phys.force):.4f} | | |")
+        rows = "; ".join(f"{a / 1000:g}-{(a + 100) / 1000:g} s: E {e:g} at {h:g} Hz" for a, e, h in d["table"])
+        out += ["", f"**Designed FES protocol (beyond the thesis).** `design_fes` (runtime/muscle/study.py) "
+                "chooses, interval by interval, E from {0, 0.5, 0.75, 1} and the frequency from {20, 35, 50} Hz "
+                "(E = 0: none), keeping the candidate whose force is nearest Phys. Norm. over that interval; "
+                f"{d['candidates_run']} candidate runs, {d['wall_s'] / 60:.1f} min.  Chosen: {rows}.  RMS over "
+                f"the run, divided by Phys. Norm.'s peak: **{d['rms_over_phys_peak']:.4f}**."]
     return out
 
 

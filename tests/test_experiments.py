@@ -143,8 +143,44 @@ def test_trace_measures_on_closed_forms():
     sig = 1.0 / (1.0 + np.exp(-(t - 250.0) / 40.0))
     assert inflection_times(t, sig) == pytest.approx([250.0], abs=5.0)
     assert inflection_times(t, t ** 2) == []
+    assert inflection_times(t, (t - 250.0) ** 3 + 1e5 * t) == []   # rising, but concave to convex
     assert fluctuation(t, 1.0 + 0.0 * t) == pytest.approx(0.0, abs=1e-12)
     # a sine of amplitude a about 1, period 10 ms, under a 50 ms window: RMS a / sqrt(2)
     assert fluctuation(t, 1.0 + 0.1 * np.sin(2 * np.pi * t / 10.0)) == pytest.approx(0.1 / np.sqrt(2), rel=0.05)
     step = np.where(t < 100.0, 1.0, 2.0)
     assert onset_time(t, step) == 100.0
+
+
+def test_the_report_says_what_has_not_run(tmp_path):
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        import experiments
+        from experiments_report import write_report
+    finally:
+        sys.path.pop(0)
+    report = tmp_path / "experiments.md"
+    write_report(experiments.studies(), tmp_path / "none", report, tmp_path)
+    text = report.read_text()
+    assert text.count("**Ours.** Not run yet.") == 9 and "## 5.3.4 Constant excitatory drive" in text
+
+
+def test_fes_design_recovers_the_protocol_that_made_its_target(tmp_path):
+    """A twin experiment: the target is the force of a known FES table; with that table's rows among the
+    candidates, the greedy design chooses them, interval by interval, and matches the target exactly."""
+    from myoforge.runtime.muscle.run import simulate_muscle
+    from myoforge.runtime.muscle.study import design_fes, read_record
+
+    base = _toml().loads(BASE)
+    base["motor_units"]["count"] = 4
+    base["protocol"].update(duration_ms=40.0, t_phys_ms=20.0, drive="table", table=[[0.0, 1.0, 50.0],
+                                                                                 [20.0, 0.6, 50.0]])
+    for key in ("E_start", "E_end"):
+        base["protocol"].pop(key)
+    base["activation"]["mode"] = "fes"
+    (tmp_path / "target.toml").write_text(dump_toml(base))
+    simulate_muscle(tmp_path / "target.toml", tmp_path / "target", murf_cache=tmp_path / "cache")
+    target = read_record(tmp_path / "target")
+    res = design_fes(base, target.t, target.force, tmp_path / "design", E_choices=(0.0, 0.6, 1.0),
+                     hz_choices=(50.0,), interval_ms=20.0, murf_cache=tmp_path / "cache", log=lambda *a: None)
+    assert res["table"] == [[0.0, 1.0, 50.0], [20.0, 0.6, 50.0]]
+    assert res["rms"] == 0.0 and np.array_equal(res["force"], target.force)

@@ -273,16 +273,16 @@ def fitted(t, y) -> np.ndarray:
 
 
 def inflection_times(t, y) -> list:
-    """Times (ms) inside the run where the 6th-order fit's curvature changes sign, with the fit rising:
-    a sigmoid (slow-fast-slow) has one."""
+    """Times (ms) inside the run (5-95 % of it) where the 6th-order fit turns from convex to concave while
+    rising: the middle of a sigmoid (slow, fast, slow)."""
     coef, _, _ = polyfit6(t, y)
     t = np.asarray(t, dtype=float)
     span = t[-1] - t[0]
-    d1 = np.polynomial.polynomial.polyder(coef, 1)
-    d2 = np.polynomial.polynomial.polyder(coef, 2)
+    P = np.polynomial.polynomial
+    d1, d2, d3 = (P.polyder(coef, k) for k in (1, 2, 3))
     out = []
-    for r in np.polynomial.polynomial.polyroots(d2):
-        if abs(r.imag) < 1e-9 and 0.05 < r.real < 0.95 and np.polynomial.polynomial.polyval(r.real, d1) > 0:
+    for r in P.polyroots(d2):
+        if abs(r.imag) < 1e-9 and 0.05 < r.real < 0.95 and P.polyval(r.real, d1) > 0 and P.polyval(r.real, d3) < 0:
             out.append(float(t[0] + r.real * span))
     return sorted(out)
 
@@ -323,3 +323,67 @@ def relative_difference(a, b):
 def mean_sd(values) -> tuple:
     v = np.asarray(list(values), dtype=float)
     return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else float("nan")
+
+
+# -- an FES protocol designed to follow a target force (beyond the thesis' 5.4) -----------------------------
+
+def design_fes(base: dict, target_t, target_force, out, *, E_choices=(0.0, 0.5, 0.75, 1.0),
+               hz_choices=(20.0, 35.0, 50.0), interval_ms: float = 100.0, murf_cache=None,
+               processes: int | None = None, log=print) -> dict:
+    """Choose (E, frequency) for each interval of an FES table so that the force follows a target trace.
+
+    Greedy, interval by interval: with the rows chosen so far, every candidate (E, Hz) for the next
+    interval is run from t = 0 (the earlier intervals' MURFs come from the MURF cache; only the mechanics
+    run again) and the one whose force is nearest the target over that interval (RMS) is kept.  Forces
+    and target are compared divided by the target's peak.  ``base``: the FES muscle's configuration
+    (a dict, as :meth:`Study.configuration` gives); its [protocol] duration is the target's.  Each
+    candidate is a run folder under ``out`` named by its table, so an interrupted design resumes.
+
+    Returns {"table": rows, "t": times, "force": the chosen protocol's force, "rms": RMS difference over
+    the run / target peak, "candidates": runs made}."""
+    from .run import simulate_muscle
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(murf_cache) if murf_cache is not None else out / "murf_cache"
+    target_t = np.asarray(target_t, dtype=float)
+    target = np.asarray(target_force, dtype=float)
+    scale = float(np.max(np.abs(target)))
+    duration = float(base["protocol"]["duration_ms"])
+    n = int(round(duration / interval_ms))
+    rows, chosen, made = [], None, 0
+    for k in range(n):
+        best = None
+        for E in E_choices:
+            for hz in (hz_choices if E > 0 else hz_choices[:1]):  # E = 0 recruits nobody: one frequency will do
+                table = rows + [[k * interval_ms, float(E), float(hz)]]
+                cfg = copy.deepcopy(base)
+                cfg["activation"]["mode"] = "fes"
+                p = cfg["protocol"]
+                for key in ("E_start", "E_end", "E", "frequency_hz"):
+                    p.pop(key, None)
+                p.update(drive="table", table=table, duration_ms=(k + 1) * interval_ms)
+                p["t_phys_ms"] = min(p.get("t_phys_ms", interval_ms), interval_ms)
+                name = "_".join(f"{e:g}x{h:g}" for _, e, h in table)
+                folder = out / name
+                folder.mkdir(exist_ok=True)
+                text = dump_toml(cfg)
+                if not _finished(folder, text):
+                    src = folder / "experiment_run.toml"
+                    src.write_text(text)
+                    simulate_muscle(src, folder, resume=(folder / "checkpoint.npz").exists(), processes=processes,
+                                    murf_cache=cache)
+                    made += 1
+                r = read_record(folder)
+                m = (r.t > k * interval_ms) & (r.t <= (k + 1) * interval_ms)
+                ref = np.interp(r.t[m], target_t, target)
+                err = float(np.sqrt(np.mean((r.force[m] - ref) ** 2)) / scale)
+                if best is None or err < best[0]:
+                    best = (err, table, r)
+        rows, chosen = best[1], best[2]
+        log(f"FES design: interval {k + 1}/{n}: E = {rows[-1][1]:g} at {rows[-1][2]:g} Hz "
+            f"(RMS over the interval {best[0]:.4f} of the target's peak)")
+    ref = np.interp(chosen.t, target_t, target)
+    rms = float(np.sqrt(np.mean((chosen.force - ref) ** 2)) / scale)
+    return {"table": rows, "t": chosen.t, "force": chosen.force, "rms": rms, "candidates": made,
+            "folder": chosen.folder}
