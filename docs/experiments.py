@@ -47,10 +47,12 @@ def design(study, out, processes=None):
     target = read_record(phys)
     base = study.configuration(next(r for r in study.runs if r.label == "Inv. Norm."), study.seeds[0])
     t0 = time.perf_counter()
+    E = tuple(study.extra.get("design_E", (0.0, 0.5, 0.75, 1.0)))
+    hz = tuple(study.extra.get("design_hz", (20.0, 35.0, 50.0)))
     res = design_fes(base, target.t, target.force, out / study.slug / "design", murf_cache=out / "murf_cache",
-                     processes=processes)
+                     processes=processes, E_choices=E, hz_choices=hz)
     info = {"table": res["table"], "rms_over_phys_peak": res["rms"], "candidates_run": res["candidates"],
-            "wall_s": time.perf_counter() - t0, "folder": str(res["folder"])}
+            "E_choices": E, "hz_choices": hz, "wall_s": time.perf_counter() - t0, "folder": str(res["folder"])}
     (out / study.slug / "design" / "design.json").write_text(json.dumps(info, indent=2) + "\n")
     print(f"FES design: {res['table']}, RMS {res['rms']:.4f} of Phys. Norm.'s peak", flush=True)
 

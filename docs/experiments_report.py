@@ -253,20 +253,31 @@ def _s534(study, rec):
     parts = []
     for a, b in ((0, 500), (500, 1000), (1000, 1500)):
         m = (r.t > a) & (r.t <= b)
-        parts.append(f"{a}-{b} ms: {fluctuation(r.t[m], r.force[m]):.4f}")
+        if m.sum() > 60:
+            parts.append(f"{a}-{b} ms: {fluctuation(r.t[m], r.force[m]):.4f}")
     out.append("- Ripple (RMS about the 50 ms moving average / mean): " + "; ".join(parts) + ".")
     return out
+
+
+def _first_spike(folder) -> float:
+    """The first spike of any unit (ms), from the run's checkpoint (it keeps the trains)."""
+    try:
+        with np.load(Path(folder) / "checkpoint.npz", allow_pickle=False) as z:
+            spikes = json.loads(str(z["meta"]))["trains"]["spikes"]
+        return min((s[0] for s in spikes if s), default=float("nan"))
+    except (OSError, KeyError, ValueError):
+        return float("nan")
 
 
 def _s535(study, rec):
     from myoforge.runtime.muscle.study import fitted, fluctuation, onset_time, r_squared
 
-    out = ["| run | onset [ms] | R^2 | ripple 300-500 ms | final N | fit slope 200-300 ms [N/s] | "
-           "fit slope 300-400 ms [N/s] |", "|---|---|---|---|---|---|---|"]
+    out = ["| run | first spike [ms] | force onset [ms] | R^2 | ripple 300-500 ms | final N | fit slope 200-300 ms "
+           "[N/s] | fit slope 300-400 ms [N/s] |", "|---|---|---|---|---|---|---|---|"]
     for run in study.runs:
         rs = list(rec.get(run.label, {}).values())
         if not rs:
-            out.append(f"| {run.label} | not run | | | | | |")
+            out.append(f"| {run.label} | not run | | | | | | |")
             continue
         r = rs[0]
         f = fitted(r.t, r.force)
@@ -276,7 +287,8 @@ def _s535(study, rec):
             ia, ib = int(np.searchsorted(r.t, a)), int(np.searchsorted(r.t, b))
             return (f[ib] - f[ia]) / ((r.t[ib] - r.t[ia]) / 1000.0)
 
-        out.append(f"| {run.label} | {onset_time(r.t, r.force):.0f} | {r_squared(r.t, r.force):.4f} | "
+        out.append(f"| {run.label} | {_first_spike(r.folder):.0f} | {onset_time(r.t, r.force, 0.1):.0f} | "
+                   f"{r_squared(r.t, r.force):.4f} | "
                    f"{fluctuation(r.t[m], r.force[m]):.4f} | {r.force[-1]:.3f} | {slope(200, 300):.2f} | "
                    f"{slope(300, 400):.2f} |")
     return out
@@ -292,8 +304,9 @@ def _s54(study, rec):
         return []
     scale = phys.force.max()
     fp = fitted(phys.t, phys.force)
-    out = ["| protocol | RMS / Phys. peak | RMS of fits / Phys. peak | RMS, each by its own max | thesis RMS | "
-           "thesis RMS of fits |", "|---|---|---|---|---|---|"]
+    out = ["| protocol | RMS / Phys. peak | RMS of fits / Phys. peak | RMS, each by its own max | RMS 0-300 ms / "
+           "Phys. peak | thesis RMS | thesis RMS of fits |", "|---|---|---|---|---|---|---|"]
+    early = phys.t <= 300.0
     for label in ("Inv. Norm.", "Inv. Slow", "Inv. New", "Inv. New (E 1 at 0.2-0.3 s)"):
         r = get.get(label)
         if r is None:
@@ -301,7 +314,8 @@ def _s54(study, rec):
         th = THESIS_54.get(label, ("-", "-"))
         out.append(f"| {label} | {np.sqrt(np.mean((r.force - phys.force) ** 2)) / scale:.4f} | "
                    f"{np.sqrt(np.mean((fitted(r.t, r.force) - fp) ** 2)) / scale:.4f} | "
-                   f"{rms_difference(r.force, phys.force):.4f} | {th[0]} | {th[1]} |")
+                   f"{rms_difference(r.force, phys.force):.4f} | "
+                   f"{np.sqrt(np.mean((r.force[early] - phys.force[early]) ** 2)) / scale:.4f} | {th[0]} | {th[1]} |")
     design = Path(phys.folder).parents[1] / "design" / "design.json"
     if design.exists():
         from myoforge.runtime.muscle.study import read_record
@@ -310,11 +324,14 @@ def _s54(study, rec):
         r = read_record(d["folder"])
         out.append(f"| designed (below) | {np.sqrt(np.mean((r.force - phys.force) ** 2)) / scale:.4f} | "
                    f"{np.sqrt(np.mean((fitted(r.t, r.force) - fp) ** 2)) / scale:.4f} | "
-                   f"{rms_difference(r.force, phys.force):.4f} | | |")
+                   f"{rms_difference(r.force, phys.force):.4f} | "
+                   f"{np.sqrt(np.mean((r.force[early] - phys.force[early]) ** 2)) / scale:.4f} | | |")
         rows = "; ".join(f"{a / 1000:g}-{(a + 100) / 1000:g} s: E {e:g} at {h:g} Hz" for a, e, h in d["table"])
         out += ["", f"**Designed FES protocol (beyond the thesis).** `design_fes` (runtime/muscle/study.py) "
-                "chooses, interval by interval, E from {0, 0.5, 0.75, 1} and the frequency from {20, 35, 50} Hz "
-                "(E = 0: none), keeping the candidate whose force is nearest Phys. Norm. over that interval; "
+                f"chooses, interval by interval, E from {{{', '.join(f'{x:g}' for x in d['E_choices'])}}} and the "
+                f"frequency from {{{', '.join(f'{x:g}' for x in d['hz_choices'])}}} Hz, keeping the candidate "
+                "whose force is nearest Phys. Norm. over that interval (each candidate continues the chosen run "
+                "from its checkpoint); "
                 f"{d['candidates_run']} candidate runs, {d['wall_s'] / 60:.1f} min.  Chosen: {rows}.  RMS over "
                 f"the run, divided by Phys. Norm.'s peak: **{d['rms_over_phys_peak']:.4f}**."]
     return out
@@ -325,7 +342,9 @@ ANALYSES = {"5.2.1": _s521, "5.2.2": _s522, "5.2.3": _s523, "5.3.1": _s531, "5.3
 
 
 def _records(study, out):
-    from myoforge.runtime.muscle.study import read_record
+    """{label: {seed: RunRecord}} of the finished runs, and of an unfinished one the force so far from its
+    checkpoint (``info["partial_ms"]`` says up to when)."""
+    from myoforge.runtime.muscle.study import RunRecord, read_record
 
     rec = {}
     for run in study.runs:
@@ -333,8 +352,17 @@ def _records(study, out):
             folder = Path(out) / study.slug / run.slug / f"seed{seed}"
             if (folder / "run.json").exists() and (folder / "force.csv").exists():
                 r = read_record(folder, run.label, seed)
-                r.spikes = None
-                rec.setdefault(run.label, {})[seed] = r
+            elif (folder / "checkpoint.npz").exists():
+                with np.load(folder / "checkpoint.npz", allow_pickle=False) as z:
+                    meta = json.loads(str(z["meta"]))
+                rows = np.asarray(meta["rows"], dtype=float).reshape(-1, 5)
+                if len(rows) < 10:
+                    continue
+                r = RunRecord(run.label, seed, folder, rows[:, 0], np.linalg.norm(rows[:, 1:4], axis=1), rows[:, 4],
+                              {"fibres": "-", "timings_s": {}, "partial_ms": float(rows[-1, 0])})
+            else:
+                continue
+            rec.setdefault(run.label, {})[seed] = r
     return rec
 
 
@@ -356,14 +384,18 @@ def write_report(studies, out, report, folder):
              "muscle's seed (`[motor_units] seed`) is varied and the spread given.", ""]
     for study in studies:
         rec = _records(study, out)
-        n_done = sum(len(v) for v in rec.values())
+        n_done = sum(1 for v in rec.values() for r in v.values() if "partial_ms" not in r.info)
+        partial = [f"{r.label} (seed {r.seed}) up to {r.info['partial_ms']:g} ms" for v in rec.values()
+                   for r in v.values() if "partial_ms" in r.info]
         n_all = len(study.runs) * len(study.seeds)
         wall, counts = _wall(rec)
         lines += [f"## {study.section} {study.title}", "",
                   f"Configuration: `docs/experiments/{study.path.name}`; {n_done} of {n_all} runs finished; wall "
                   f"time of the finished runs {wall / 60:.1f} min on this 2-core machine (MURF intervals: "
                   f"{counts['run']} run, {counts['shared']} shared within a run, {counts['from_cache']} from the "
-                  "cache of earlier runs).", "",
+                  "cache of earlier runs)." + (f"  **Unfinished, shown as far as it ran:** {'; '.join(partial)} "
+                                              "(run `python3 docs/experiments.py` again to continue it)." if partial else ""),
+                  "",
                   "**The thesis.** " + " ".join(study.thesis.split()), ""]
         if not rec:
             lines += ["**Ours.** Not run yet.", ""]

@@ -184,3 +184,19 @@ def test_fes_design_recovers_the_protocol_that_made_its_target(tmp_path):
                      hz_choices=(50.0,), interval_ms=20.0, murf_cache=tmp_path / "cache", log=lambda *a: None)
     assert res["table"] == [[0.0, 1.0, 50.0], [20.0, 0.6, 50.0]]
     assert res["rms"] == 0.0 and np.array_equal(res["force"], target.force)
+
+
+def test_a_branch_must_share_the_history_before_its_checkpoint(tmp_path):
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    base = _toml().loads(BASE)
+    base["protocol"].update(duration_ms=20.0, t_phys_ms=10.0, drive="table", table=[[0.0, 1.0, 50.0]])
+    for key in ("E_start", "E_end"):
+        base["protocol"].pop(key)
+    base["activation"]["mode"] = "fes"
+    (tmp_path / "a.toml").write_text(dump_toml(base))
+    simulate_muscle(tmp_path / "a.toml", tmp_path / "a")
+    base["protocol"].update(duration_ms=30.0, table=[[0.0, 0.5, 50.0], [20.0, 1.0, 50.0]])
+    (tmp_path / "b.toml").write_text(dump_toml(base))
+    with pytest.raises(ValueError, match="differs before its checkpoint"):
+        simulate_muscle(tmp_path / "b.toml", tmp_path / "b", branch_from=tmp_path / "a")

@@ -335,12 +335,13 @@ def load_configuration(path):
 
 
 def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = False, processes: int | None = None,
-                    mpi: bool = False, murf_cache=None):
+                    mpi: bool = False, murf_cache=None, branch_from=None):
     """Run the configuration and write the run folder; returns (MuscleResult, {what: path}).
 
     ``mpi``: the MURFs over the MPI ranks of ``mpiexec -n N`` (mpi4py, ``pip install myoforge[mpi]``);
     rank 0 does the rest and writes the folder, the other ranks return (None, {}).
-    ``murf_cache``: a folder of MURF intervals (:class:`.simulation.MurfCache`) shared between runs."""
+    ``murf_cache``: a folder of MURF intervals (:class:`.simulation.MurfCache`) shared between runs.
+    ``branch_from``: a run folder to start from (:meth:`.simulation.WholeMuscle.run`)."""
     from ..io import atomic_write
     from .force import plot_force, write_force_csv
     from .simulation import WholeMuscle
@@ -370,7 +371,7 @@ def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = Fals
     series = ParaViewSeries(out / "series", wm, structure.fibres, every) if rank == 0 and every > 0 else None
     t1 = time.perf_counter()
     result = wm.run(checkpoint=out, resume=resume, progress=progress and rank == 0, keep_fields=True,
-                    each_ms=series)
+                    each_ms=series, branch_from=branch_from)
     wall = time.perf_counter() - t1
     if result is None:  # an MPI rank other than 0
         return None, {}

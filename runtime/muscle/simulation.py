@@ -462,11 +462,30 @@ class WholeMuscle:
         atomic_write(self._checkpoint_path(folder),
                      lambda f: np.savez(f, u=u, p=p, murf_states=states, meta=np.array(meta)))
 
-    def _load_checkpoint(self, folder):
+    def _branch_compatible(self, theirs: dict, t: float) -> bool:
+        """Whether a checkpoint made at ``t`` by a run with ``theirs`` settings is this run's state at ``t``:
+        the same settings but for the duration and the drive after ``t`` (a drive table may differ in its
+        rows from ``t`` on; another drive must be the same)."""
+        mine = json.loads(json.dumps(self.settings()))
+        a = {k: v for k, v in theirs.items() if k not in ("duration", "drive")}
+        b = {k: v for k, v in mine.items() if k not in ("duration", "drive")}
+        if a != b:
+            return False
+        da, db = theirs["drive"], mine["drive"]
+        if da.get("kind") == db.get("kind") == "table":
+            before = lambda rows: [r for r in rows if r[0] < t - 1e-9]  # noqa: E731
+            return before(da["rows"]) == before(db["rows"]) and bool(before(db["rows"]))
+        return da == db
+
+    def _load_checkpoint(self, folder, branch: bool = False):
         path = self._checkpoint_path(folder)
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
-            if meta["settings"] != json.loads(json.dumps(self.settings())):
+            if branch:
+                if not self._branch_compatible(meta["settings"], meta["interval"] * self.t_phys):
+                    raise ValueError(f"{path}: the run to branch from differs before its checkpoint "
+                                     f"(t = {meta['interval'] * self.t_phys:g} ms) in more than its drive's later rows")
+            elif meta["settings"] != json.loads(json.dumps(self.settings())):
                 raise ValueError(f"{path}: the checkpoint was made with other settings; remove it or run without "
                                  "--resume")
             u, p, states = z["u"].copy(), z["p"].copy(), z["murf_states"].copy()
@@ -506,9 +525,13 @@ class WholeMuscle:
             "units": len(self.pool.slow), "tol": self.tol}
 
     def run(self, checkpoint: str | os.PathLike | None = None, resume: bool = False, progress: bool = False,
-            keep_fields: bool = False, each_ms=None) -> MuscleResult:
+            keep_fields: bool = False, each_ms=None, branch_from=None) -> MuscleResult:
         """The coupled run.  ``each_ms(t, u, p, A2_gauss, A2_points, F)`` is called after every mechanics
-        solve (e.g. to write a ParaView series); ``checkpoint`` is a folder for the checkpoint."""
+        solve (e.g. to write a ParaView series); ``checkpoint`` is a folder for the checkpoint.
+
+        ``branch_from``: a run folder whose checkpoint (at t_k) this run starts from, when the two runs
+        differ only in their drive table's rows from t_k on and in their duration (one protocol's
+        continuations, e.g. the candidates of :func:`.study.design_fes`)."""
         n_int = int(round(self.duration / self.t_phys))
         show = progress and sys.stderr.isatty()
         mech = self.mechanics
@@ -521,6 +544,12 @@ class WholeMuscle:
             if checkpoint is None or not self._checkpoint_path(checkpoint).exists():
                 raise ValueError(f"--resume: no checkpoint in {checkpoint}")
             k0, u, p, rows = self._load_checkpoint(checkpoint)
+        elif branch_from is not None:
+            if isinstance(self.pool, MpiMurfPool):
+                raise ValueError("branching from a checkpoint is not available with MPI ranks")
+            if not self._checkpoint_path(branch_from).exists():
+                raise ValueError(f"branch: no checkpoint in {branch_from}")
+            k0, u, p, rows = self._load_checkpoint(branch_from, branch=True)
         if isinstance(self.pool, MpiMurfPool):
             self.pool.comm.bcast((k0, self.trains.state() if resume else None), root=0)
             self.pool.share(self.pool.states)

@@ -291,6 +291,8 @@ def fluctuation(t, y, window_ms: float = 50.0) -> float:
     """The ripple of a trace: RMS of its difference from its own moving average over ``window_ms``,
     relative to the trace's mean (a fatigue- and drive-independent measure of smoothness)."""
     y = np.asarray(y, dtype=float)
+    if len(y) < 3:
+        return float("nan")
     dt = float(np.median(np.diff(t)))
     n = max(1, int(round(window_ms / dt)))
     if len(y) <= n:
@@ -333,8 +335,9 @@ def design_fes(base: dict, target_t, target_force, out, *, E_choices=(0.0, 0.5, 
     """Choose (E, frequency) for each interval of an FES table so that the force follows a target trace.
 
     Greedy, interval by interval: with the rows chosen so far, every candidate (E, Hz) for the next
-    interval is run from t = 0 (the earlier intervals' MURFs come from the MURF cache; only the mechanics
-    run again) and the one whose force is nearest the target over that interval (RMS) is kept.  Forces
+    interval is run from the chosen run's checkpoint at the interval's start (``branch_from``; the same
+    state, bit for bit, as running it from t = 0) and the one whose force is nearest the target over that
+    interval (RMS) is kept.  Forces
     and target are compared divided by the target's peak.  ``base``: the FES muscle's configuration
     (a dict, as :meth:`Study.configuration` gives); its [protocol] duration is the target's.  Each
     candidate is a run folder under ``out`` named by its table, so an interrupted design resumes.
@@ -371,8 +374,9 @@ def design_fes(base: dict, target_t, target_force, out, *, E_choices=(0.0, 0.5, 
                 if not _finished(folder, text):
                     src = folder / "experiment_run.toml"
                     src.write_text(text)
-                    simulate_muscle(src, folder, resume=(folder / "checkpoint.npz").exists(), processes=processes,
-                                    murf_cache=cache)
+                    resume = (folder / "checkpoint.npz").exists()
+                    simulate_muscle(src, folder, resume=resume, processes=processes, murf_cache=cache,
+                                    branch_from=None if resume or chosen is None else chosen.folder)
                     made += 1
                 r = read_record(folder)
                 m = (r.t > k * interval_ms) & (r.t <= (k + 1) * interval_ms)
