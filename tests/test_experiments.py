@@ -200,3 +200,22 @@ def test_a_branch_must_share_the_history_before_its_checkpoint(tmp_path):
     (tmp_path / "b.toml").write_text(dump_toml(base))
     with pytest.raises(ValueError, match="differs before its checkpoint"):
         simulate_muscle(tmp_path / "b.toml", tmp_path / "b", branch_from=tmp_path / "a")
+
+
+def test_a_shared_murf_is_the_murf_each_unit_would_run_alone():
+    """The pool's sharing against an independent reference: each unit's MURF run in a pool of its own."""
+    from myoforge.runtime.muscle.simulation import MurfPool, MurfSettings
+
+    settings = MurfSettings(length=4.0, dx=0.125)
+    slow = np.array([True, True, True, False])
+    first = [[], [3.0], [], [3.0]]                      # units 0 and 2 alike; 1 has a pulse; 3 is fast
+    second = [[12.0], [3.0], [], [3.0]]                 # now unit 0 fires and unit 2 does not
+    pool = MurfPool(slow, settings)
+    together = [pool.advance(0.0, 10.0, first), pool.advance(10.0, 20.0, second)]
+    assert pool.counts == {"run": 3 + 4, "shared": 1, "from_cache": 0}
+    for u in range(4):
+        alone = MurfPool(slow[u:u + 1], settings)
+        for (A1, A2), t0, spikes in zip(together, (0.0, 10.0), (first, second)):
+            a1, a2 = alone.advance(t0, t0 + 10.0, [spikes[u]])
+            assert np.array_equal(a1[0], A1[u]) and np.array_equal(a2[0], A2[u]), (u, t0)
+    assert not np.array_equal(together[1][1][0], together[1][1][2])   # the pulse at 12 ms made a difference
