@@ -381,7 +381,11 @@ def write_report(studies, out, report, folder):
              "that does not penalise a trace for rising); `R^2` is the thesis' eq. 5.2 for the 6th-order fit.  "
              "Runs of one experiment share the recruitment's random seed, so that they differ only in the factor "
              "studied; where the thesis drew its conclusion from one random muscle (5.2.2, 5.2.3, 5.3.3) the "
-             "muscle's seed (`[motor_units] seed`) is varied and the spread given.", ""]
+             "muscle's seed (`[motor_units] seed`) is varied and the spread given.", "",
+             "**Wall times** are those of the runs as they were made here, in the script's order (5.2.1, 5.3.2, "
+             "5.3.3, 5.2.2, 5.3.1, 5.2.3, 5.4, 5.3.5, 5.3.4), two MURF worker processes, sometimes beside other "
+             "work on the same 2 cores.  An experiment late in the order found many of its MURFs in the cache "
+             "that earlier ones filled, so its time is what it cost after them, not alone.", ""]
     for study in studies:
         rec = _records(study, out)
         n_done = sum(1 for v in rec.values() for r in v.values() if "partial_ms" not in r.info)
@@ -408,6 +412,12 @@ def write_report(studies, out, report, folder):
                 s = min(by_seed)
                 r = by_seed[s]
                 curves.append((f"{run.label}" + (f" (seed {s})" if len(study.seeds) > 1 else ""), r.t, r.force))
+        design = Path(out) / study.slug / "design" / "design.json"
+        if study.section == "5.4" and design.exists():
+            from myoforge.runtime.muscle.study import read_record
+
+            r = read_record(json.loads(design.read_text())["folder"])
+            curves.append(("designed FES protocol (design_fes)", r.t, r.force))
         _plot(png, f"{study.section} {study.title}", curves)
         lines += [f"**Ours.** ![{study.section}](experiments/{png.name})", ""]
         lines += _common_rows(study, rec) + [""]
