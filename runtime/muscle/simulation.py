@@ -150,16 +150,17 @@ def _file_digest(path) -> str:
 
 def murf_origin(settings: MurfSettings, slow: bool) -> str:
     """The key of a MURF that has not run yet: everything its result depends on apart from its firing
-    history.  The compiled model's module file, the fibre code (``fibre.py`` and the batch solver) and
-    the settings, hashed; a change of any of these gives new keys (and a cold :class:`MurfCache`)."""
+    history.  The compiled model's module file, the runtime's code (every module and extension of
+    ``myoforge.runtime``, and this file, which runs the MURF) and the settings, hashed; a change of any of
+    these gives new keys (and a cold :class:`MurfCache`)."""
     import hashlib
 
-    from .. import _batch, fibre
     from ..kernels import Kernel
 
     module = Kernel(settings.model(slow)).module
-    parts = {"model": _file_digest(module.__file__), "fibre": _file_digest(fibre.__file__),
-             "batch": _file_digest(_batch.__file__),
+    runtime = Path(__file__).resolve().parents[1]
+    code = sorted(p for p in runtime.iterdir() if p.suffix in (".py", ".so", ".c", ".h")) + [Path(__file__)]
+    parts = {"model": _file_digest(module.__file__), "code": [[p.name, _file_digest(p)] for p in code],
              "settings": [settings.length, settings.dx, settings.dt, sorted(settings.options.items()),
                           settings.adaptive]}
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=repr).encode()).hexdigest()

@@ -147,11 +147,8 @@ def load_study(path) -> Study:
     for run in runs:
         cfg = study.configuration(run, seeds[0])
         where = f"{path}: [[runs]] {run.label!r}"
-        try:
-            MuscleConfig.from_dict({k: v for k, v in cfg.items() if k not in SIMULATION_TABLES}, source=where)
-            SimulationConfig.from_dict(cfg, source=where)
-        except ConfigError as exc:
-            raise ConfigError(str(exc)) from None
+        MuscleConfig.from_dict({k: v for k, v in cfg.items() if k not in SIMULATION_TABLES}, source=where)
+        SimulationConfig.from_dict(cfg, source=where)
     return study
 
 
