@@ -36,8 +36,10 @@ def _ms(values, d=3):
     return f"{m:.{d}f} ± {s:.{d}f}"
 
 
-def _plot(path, title, curves, ylabel="force |F| [N]", fits=True):
-    """curves: [(label, t, y)]: the traces, and their 6th-order fits dashed."""
+def _plot(path, title, curves, ylabel="force |F| [N]", fits=True, panels=None):
+    """curves: [(label, t, y)]: the traces, and their 6th-order fits dashed.  ``panels``: [(panel title,
+    word)]: one panel per entry with the curves whose label contains the word (same y axis), so that no
+    panel holds more curves than there are distinct colours."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -45,16 +47,26 @@ def _plot(path, title, curves, ylabel="force |F| [N]", fits=True):
 
     from myoforge.runtime.muscle.study import fitted
 
-    fig, ax = plt.subplots(figsize=(8, 4.2))
-    for i, (label, t, y) in enumerate(curves):
-        colour = f"C{i % 10}"
-        ax.plot(t, y, color=colour, lw=1.0, label=label)
-        if fits:
-            ax.plot(t, fitted(t, y), color=colour, lw=0.9, ls="--")
-    ax.set_xlabel("time [ms]")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title + ("  (dashed: 6th-order fits, eq. 5.1)" if fits else ""), fontsize=9)
-    ax.legend(fontsize=7, ncol=2 if len(curves) > 6 else 1, loc="upper left")
+    groups = [(title, curves)] if not panels else \
+        [(name, [c for c in curves if word in c[0]]) for name, word in panels]
+    fig, axes = plt.subplots(1, len(groups), figsize=(8 if len(groups) == 1 else 12, 4.2), sharey=True,
+                             squeeze=False)
+    for ax, (name, group) in zip(axes[0], groups):
+        for i, (label, t, y) in enumerate(group):
+            colour = f"C{i % 10}"
+            ax.plot(t, y, color=colour, lw=1.0, label=label)
+            if fits:
+                ax.plot(t, fitted(t, y), color=colour, lw=0.9, ls="--")
+        ax.set_xlabel("time [ms]")
+        ax.legend(fontsize=7, loc="upper left")
+        if panels:
+            ax.set_title(name, fontsize=9)
+    note = "  (dashed: 6th-order fits, eq. 5.1)" if fits else ""
+    if panels:
+        fig.suptitle(title + note, fontsize=9)
+    else:
+        axes[0][0].set_title(title + note, fontsize=9)
+    axes[0][0].set_ylabel(ylabel)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -418,7 +430,8 @@ def write_report(studies, out, report, folder):
 
             r = read_record(json.loads(design.read_text())["folder"])
             curves.append(("designed FES protocol (design_fes)", r.t, r.force))
-        _plot(png, f"{study.section} {study.title}", curves)
+        panels = [("normal (70 % slow)", "70 %"), ("95 % slow", "95 %")] if study.section == "5.3.5" else None
+        _plot(png, f"{study.section} {study.title}", curves, panels=panels)
         lines += [f"**Ours.** ![{study.section}](experiments/{png.name})", ""]
         lines += _common_rows(study, rec) + [""]
         extra = ANALYSES.get(study.section, lambda s, r: [])(study, rec)

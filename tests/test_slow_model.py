@@ -1,4 +1,5 @@
 """The bundled slow-twitch variant (cellml_models/make_slow.py, shorten_slow_parameters.md)."""
+import json
 import re
 import subprocess
 import sys
@@ -12,6 +13,7 @@ from myoforge.runtime import Kernel, PulseTrain, simulate
 ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ROOT / "cellml_models" / "shorten_slow.cellml"
 DAVIDSON = ROOT.parent / "shared" / "cellml" / "shorten_2007_slow_twitch_davidson_2014.cellml"
+AUTHORS_VALUES = ROOT / "tests" / "reference" / "davidson_2014_slow_values.json"
 
 
 @pytest.fixture(scope="module")
@@ -48,14 +50,17 @@ AUTHOR_ONLY = {"x_0", "x_1", "x_2", "eta", "zeta", "dummy", "L_S", "L_S_0", "T_t
 OURS_ONLY = {"L_x", "T_tot"}
 
 
+def _authors_values() -> dict:
+    """The author's file's values: from tests/reference (made by make_davidson_slow_values.py from the file)."""
+    data = json.loads(AUTHORS_VALUES.read_text())
+    return {(c, v): x for c, v, x in data["values"]}
+
+
 def test_values_are_the_cellml_authors_slow_twitch_file():
     """Every parameter and initial value equals J. Davidson's 2014 slow-twitch file (the independent
-    reference: ../shared/cellml, not used by make_slow.py), apart from that file's later
-    crossbridge-strain edits."""
-    if not DAVIDSON.exists():
-        pytest.skip(f"{DAVIDSON} not found")
+    reference, not used by make_slow.py), apart from that file's later crossbridge-strain edits."""
     ours = _initial_values(BUNDLED)
-    theirs = _initial_values(DAVIDSON)
+    theirs = _authors_values()
     assert {k for k in set(theirs) - set(ours) if k[1] not in AUTHOR_ONLY} == {("wal_environment", "I_HH")}
     assert {k for k in set(ours) - set(theirs) if k[1] not in OURS_ONLY} == set()
     # rtol 1e-7: the author's file writes tau_K2 = tau_Na2 = 350 * 0.2 / 0.00174 to 8 digits (40229.885)
@@ -63,6 +68,12 @@ def test_values_are_the_cellml_authors_slow_twitch_file():
               if not np.isclose(ours[k], theirs[k], rtol=1e-7, atol=0.0)}
     assert not differ, differ
     assert ours[("razumova", "T_tot")] == theirs[("razumova", "T_tot_0")]
+
+
+def test_the_stored_values_are_the_authors_file():
+    if not DAVIDSON.exists():
+        pytest.skip(f"{DAVIDSON} not found (the comparison above uses the stored values)")
+    assert _initial_values(DAVIDSON) == _authors_values()
 
 
 def test_make_slow_reproduces_the_bundled_file(tmp_path):
