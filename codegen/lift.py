@@ -358,7 +358,7 @@ def _time_only_definition(assignments, target, states, constants):
         expr = expr.subs(s, e)
     if expr.free_symbols & {s.symbol for s in states}:
         return None
-    return expr.subs({k: v for k, v in constants.items() if v is not None})
+    return expr  # its constants are substituted once the parameters are known (lift_model)
 
 
 ALL_PARAMETERS = "all"  # parameters=["all"]: keep every literal constant a run-time parameter
@@ -461,6 +461,11 @@ def lift_model(
         param_vars.append(Var(var.qname, var.units, "parameter", var.value))
         meta[sym] = param_vars[-1]
         del constants[sym]
+
+    # the constants of the built-in input equations, now that the parameters are taken out of them: a
+    # parameter stays a symbol there (a stimulus amplitude set at run time acts on the built-in stimulus)
+    known = {k: v for k, v in constants.items() if v is not None}
+    defaults = [None if d is None else d.subs(known) for d in defaults]
 
     output_vars = []
     defined = {s for s, _ in assignments}
