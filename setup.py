@@ -31,12 +31,18 @@ def cvode_extension():
     if sundials is None or klu is None or os.environ.get("MYOFORGE_NO_CVODE"):
         print("myoforge build: SUNDIALS with KLU not found; building without the CVODE backend", flush=True)
         return None
-    print(f"myoforge build: CVODE + KLU backend from {sundials}", flush=True)
+    # CVODES is CVODE with forward sensitivities (Debian ships it in the same package); the one solver source
+    # builds against either, and only the CVODES build can integrate sensitivities
+    cvodes = _find_include("cvodes/cvodes.h") == sundials and not os.environ.get("MYOFORGE_NO_CVODES")
+    print(f"myoforge build: {'CVODES' if cvodes else 'CVODE (no sensitivities)'} + KLU backend from {sundials}",
+          flush=True)
     return Extension(
         "myoforge.runtime._cvode",
         ["runtime/_cvode.pyx", "runtime/cvode_solver.c"],
         include_dirs=["runtime", sundials, os.path.join(klu, "suitesparse")],
-        libraries=["sundials_cvode", "sundials_nvecserial", "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"],
+        libraries=["sundials_cvodes" if cvodes else "sundials_cvode", "sundials_nvecserial",
+                   "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"],
+        define_macros=[("MF_CVODES", "1")] if cvodes else [],
         extra_compile_args=["-O2"],
     )
 

@@ -42,7 +42,7 @@ from pathlib import Path
 
 from .errors import CompileError
 
-GENERATOR_VERSION = "0.2.0"  # 0.2: model roles in the metadata
+GENERATOR_VERSION = "0.3.0"  # 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
 DEFAULT_KERNEL_CFLAGS = (
     "-O3", "-march=native", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd",
     "-DMYOFORGE_SIMD_MATH",

@@ -51,18 +51,45 @@ class Jacobian:
     rows: tuple[int, ...]
     cols: tuple[int, ...]
     values: tuple[sp.Expr, ...]
+    # df/dp of the declared parameters, by the same chain rule: entry k is d rate[p_rows[k]] / d parameter
+    # p_cols[k]; sorted by parameter, then row (CSC over the parameters)
+    p_rows: tuple[int, ...] = ()
+    p_cols: tuple[int, ...] = ()
+    p_values: tuple[sp.Expr, ...] = ()
+    # d output / d (states, parameters): column j < n_states is state j, n_states + k parameter k;
+    # sorted by output, then column (CSR over the outputs)
+    out_rows: tuple[int, ...] = ()
+    out_cols: tuple[int, ...] = ()
+    out_values: tuple[sp.Expr, ...] = ()
 
     @property
     def nnz(self) -> int:
         return len(self.values)
 
-    def indptr(self, n: int) -> list[int]:
+    @property
+    def p_nnz(self) -> int:
+        return len(self.p_values)
+
+    @property
+    def out_nnz(self) -> int:
+        return len(self.out_values)
+
+    def with_values(self, values, p_values, out_values, derivatives=()) -> "Jacobian":
+        return dataclasses.replace(self, derivatives=tuple(derivatives), values=tuple(values),
+                                   p_values=tuple(p_values), out_values=tuple(out_values))
+
+    @staticmethod
+    def pointers(keys, n: int) -> list[int]:
+        """CSR/CSC pointers of length n + 1 for entries grouped by ``keys`` (sorted)."""
         ptr = [0] * (n + 1)
-        for r in self.rows:
+        for r in keys:
             ptr[r + 1] += 1
         for i in range(n):
             ptr[i + 1] += ptr[i]
         return ptr
+
+    def indptr(self, n: int) -> list[int]:
+        return self.pointers(self.rows, n)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,19 @@ cdef extern from "cvode_solver.h" nogil:
     ctypedef void (*mf_rhs_fn)(double, const double *, const double *, const double *, double *)
     ctypedef void (*mf_jac_fn)(double, const double *, const double *, const double *, double *)
     ctypedef void (*mf_inputs_fn)(double, const double *, double *)
+    ctypedef void (*mf_dfdp_fn)(double, const double *, const double *, const double *, double *)
+    ctypedef struct mf_sensitivities:
+        int n_sens
+        mf_dfdp_fn dfdp
+        const int *dfdp_indptr
+        const int *dfdp_indices
+        int dfdp_nnz
+        const int *param
+        const double *pbar
+        double *s
+        double *s_out
+        int staggered
+        int error_control
     ctypedef struct mf_problem:
         mf_rhs_fn rhs
         mf_jac_fn jac
@@ -32,19 +45,27 @@ cdef extern from "cvode_solver.h" nogil:
         double *bad_y
         double *bad_t
         int *bad_count
+        const mf_sensitivities *sens
     int MF_N_STATS
+    int mf_cvode_has_sensitivities()
     int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long *stats,
                        double *t_fail, char *message, int message_len)
 
 STAT_NAMES = ("steps", "rhs_evaluations", "jacobian_evaluations", "lu_factorisations",
-              "error_test_failures", "nonlinear_convergence_failures", "segments")
+              "error_test_failures", "nonlinear_convergence_failures", "segments",
+              "sensitivity_rhs_evaluations", "sensitivity_error_test_failures")
+HAS_SENSITIVITIES = bool(mf_cvode_has_sensitivities())
 
 
 def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin_inputs, const double[::1] edges,
           const double[::1] t_out, double rtol, const double[::1] atol, double max_step, long max_steps,
-          int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0):
+          int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0, sens=None):
     """Integrate; returns (states at t_out, last state, stats dict, None) or (..., (t_fail, message, bad)),
-    bad = (t, state) of the last non-finite right-hand side (or None)."""
+    bad = (t, state) of the last non-finite right-hand side (or None).
+
+    ``sens``: None, or a dict with ``param`` (int per sensitivity: a parameter index, -1 for an initial
+    value), ``pbar`` (scales), ``s0`` (n_sens x n, overwritten with the last sensitivities), ``s_out``
+    (n_out x n_sens x n, filled), ``staggered`` and ``error_control``: forward sensitivities (CVODES)."""
     caps = module.c_functions()
     cdef mf_problem pb
     cdef int n = module.N_STATES
@@ -89,6 +110,33 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     pb.bad_y = &bad_y[0]
     pb.bad_t = &bad_t
     pb.bad_count = &bad_count
+    cdef mf_sensitivities sp
+    cdef const int[::1] s_param
+    cdef const double[::1] s_pbar
+    cdef double[:, ::1] s_s
+    cdef double[:, :, ::1] s_out
+    cdef const int[::1] dfdp_indptr
+    cdef const int[::1] dfdp_indices
+    pb.sens = NULL
+    if sens is not None:
+        s_param = np.ascontiguousarray(sens["param"], dtype=np.int32)
+        s_pbar = np.ascontiguousarray(sens["pbar"], dtype=float)
+        s_s = sens["s0"]
+        s_out = sens["s_out"]
+        dfdp_indptr = np.ascontiguousarray(module.DFDP_INDPTR, dtype=np.int32)
+        dfdp_indices = np.ascontiguousarray(module.DFDP_INDICES, dtype=np.int32) if module.DFDP_NNZ else np.zeros(1, np.int32)
+        sp.n_sens = s_param.shape[0]
+        sp.dfdp = <mf_dfdp_fn>PyCapsule_GetPointer(caps["dfdp"], b"myoforge.dfdp")
+        sp.dfdp_indptr = &dfdp_indptr[0]
+        sp.dfdp_indices = &dfdp_indices[0]
+        sp.dfdp_nnz = module.DFDP_NNZ
+        sp.param = &s_param[0]
+        sp.pbar = &s_pbar[0]
+        sp.s = &s_s[0, 0]
+        sp.s_out = &s_out[0, 0, 0] if t_out.shape[0] else NULL
+        sp.staggered = 1 if sens.get("staggered") else 0
+        sp.error_control = 1 if sens.get("error_control", True) else 0
+        pb.sens = &sp
     cdef int status
     with nogil:
         status = mf_cvode_solve(&pb, &y[0], &yo[0, 0] if t_out.shape[0] else NULL, stats, &t_fail, msg, 512)

@@ -137,6 +137,9 @@ def simulate(
     backend: str = "auto",
     cvode_options: Mapping[str, int] | None = None,
     progress: bool = False,
+    sensitivities=None,
+    sensitivity_method: str = "simultaneous",
+    sensitivity_error_control: bool = True,
 ) -> CellResult:
     """Integrate one cell of ``kernel`` (a :class:`Kernel`, module or bundled name).
 
@@ -174,6 +177,18 @@ def simulate(
         "lsetup_frequency": 5}`` takes about 40 % fewer steps on the Shorten
         model, but its global error at the same rtol is about twice as large;
         ``benchmarks/cell.py`` prints the work-precision comparison.
+    sensitivities:
+        Names of declared parameters and of states (for their initial values)
+        whose forward sensitivities to integrate with the states, on CVODES
+        with the analytic Jacobian and the generated df/dp (see
+        :mod:`myoforge.runtime.sensitivity`); then ``result.sensitivity(var,
+        wrt)`` gives d var / d wrt for a state or output.  A constant that is
+        not a declared parameter must be made one at compile time
+        (``parameters=[...]`` or ``"all"``).
+    sensitivity_method, sensitivity_error_control:
+        CVODES' corrector for the sensitivities, ``"simultaneous"`` or
+        ``"staggered"``, and whether they take part in the local error test
+        (default yes: their accuracy is then controlled as the states' is).
     """
     if not isinstance(kernel, Kernel):
         kernel = Kernel(kernel)
@@ -218,9 +233,16 @@ def simulate(
     edges = _segments(kernel, p, t0, t_end, proto_list, t_eval)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    sens = None
+    if sensitivities is not None:
+        from .sensitivity import plan_sensitivities
+
+        sens = plan_sensitivities(kernel, sensitivities, p, y, proto_list, backend, sensitivity_method,
+                                  sensitivity_error_control)
+        backend = "cvode"
     if kernel.n_states == 0:
         backend = "none"  # an algebraic model: nothing to integrate, outputs below
-    chosen = backend == "auto"
+    chosen = backend == "auto" and sens is None
     if backend == "auto":
         uniform_rtol = bool(np.all(rtol_v == rtol_v[0]))
         backend = "cvode" if cvode_available() and _cvode_inputs(proto_list) and uniform_rtol else "lsoda"
@@ -243,7 +265,7 @@ def simulate(
     elif backend == "cvode":
         try:
             states_out, stats = _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
-                                                 max_steps_per_segment, show, options)
+                                                 max_steps_per_segment, show, options, sens)
         except IntegrationError as exc:
             if not chosen:
                 raise
@@ -272,7 +294,11 @@ def simulate(
     for k, pr in enumerate(proto_list):
         inputs_out[:, k] = pr.values(t_eval)
     outputs_out = mod.outputs_trajectory(t_eval, np.ascontiguousarray(states_out), p, inputs_out)
-    return CellResult(kernel, t_eval, states_out, outputs_out, inputs_out, p.copy(), stats)
+    result = CellResult(kernel, t_eval, states_out, outputs_out, inputs_out, p.copy(), stats)
+    if sens is not None:
+        result.sensitivity_names = sens.names
+        result.state_sensitivities = sens.s_out
+    return result
 
 
 def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress):
@@ -393,7 +419,7 @@ def _cvode_inputs(proto_list):
 
 
 def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress,
-                     options=None):
+                     options=None, sens=None):
     """SUNDIALS CVODE (BDF) with KLU on the analytic CSR Jacobian, entirely in C."""
     if not cvode_available():
         raise ValueError("the CVODE backend was not built (install SUNDIALS with KLU, e.g. Debian's "
@@ -414,7 +440,8 @@ def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         return _cvode.solve(
             kernel.module, np.ascontiguousarray(y), np.ascontiguousarray(p), u_seg, mode == "builtin",
             np.ascontiguousarray(edges, dtype=float), np.ascontiguousarray(t_eval), float(rtol_v[0]),
-            np.ascontiguousarray(atol_v), float(max_step), int(max_steps), **{k: int(v) for k, v in opts.items()})
+            np.ascontiguousarray(atol_v), float(max_step), int(max_steps), **{k: int(v) for k, v in opts.items()},
+            sens=sens.arguments(len(t_eval)) if sens is not None else None)
 
     options = dict(options or {})
     states_out, y_last, stats, failure = run(options)

@@ -5,12 +5,23 @@
    The span is cut at `edges`; CVODE is re-initialised at each edge (so no
    step straddles a stimulus edge), with a stop time at the segment's end.
    Inputs are either constant per segment (`u_seg`), or the kernel's built-in
-   input function evaluated at t clipped strictly inside the segment. */
+   input function evaluated at t clipped strictly inside the segment.
+
+   Built against CVODES (MF_CVODES), the same solver also integrates forward
+   sensitivities: ds_i/dt = J s_i + df/dp_i, from the kernel's analytic CSR
+   Jacobian and its generated df/dp (CSC over the parameters), all
+   sensitivities in one callback, re-initialised with the state at every edge
+   (the edges are fixed times, so s is continuous across them). */
 #include <math.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 
+#ifdef MF_CVODES
+#include <cvodes/cvodes.h> /* CVODE with forward sensitivities; without them it runs as CVODE does */
+#else
 #include <cvode/cvode.h>
+#endif
 #include <nvector/nvector_serial.h>
 #include <sunlinsol/sunlinsol_klu.h>
 #include <sunmatrix/sunmatrix_sparse.h>
@@ -28,7 +39,18 @@ typedef struct {
     int n, nnz;
     double *bad_y, *bad_t;
     int *bad_count;
+    const mf_sensitivities *sens;
+    double *jv, *dv;  /* scratch: Jacobian and df/dp values, for the sensitivity right-hand side */
 } mf_data;
+
+int mf_cvode_has_sensitivities(void)
+{
+#ifdef MF_CVODES
+    return 1;
+#else
+    return 0;
+#endif
+}
 
 /* SUNDIALS prints its errors to stderr by default; keep the last one for our own message instead. */
 static void err_handler(int error_code, const char *module, const char *function, char *msg, void *eh_data)
@@ -77,6 +99,36 @@ static int jac_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J, void *use
     return 0;
 }
 
+#ifdef MF_CVODES
+/* ds_i/dt = J s_i + df/dp_i for all i at once: one Jacobian and one df/dp evaluation per call. */
+static int fs_cb(int ns, sunrealtype t, N_Vector y, N_Vector ydot, N_Vector *ys, N_Vector *ysdot, void *user,
+                 N_Vector t1, N_Vector t2)
+{
+    (void)ydot; (void)t1; (void)t2;
+    mf_data *d = (mf_data *)user;
+    const mf_sensitivities *sp = d->sens;
+    double tc = set_inputs(d, t);
+    const double *yy = N_VGetArrayPointer(y);
+    d->jac(tc, yy, d->p, d->u, d->jv);
+    if (sp->dfdp_nnz) sp->dfdp(tc, yy, d->p, d->u, d->dv);
+    for (int i = 0; i < ns; ++i) {
+        const double *s = N_VGetArrayPointer(ys[i]);
+        double *o = N_VGetArrayPointer(ysdot[i]);
+        for (int r = 0; r < d->n; ++r) {
+            double acc = 0.0;
+            for (int k = d->indptr[r]; k < d->indptr[r + 1]; ++k) acc += d->jv[k] * s[d->indices[k]];
+            o[r] = acc;
+        }
+        int q = sp->param[i];
+        if (q >= 0)
+            for (int k = sp->dfdp_indptr[q]; k < sp->dfdp_indptr[q + 1]; ++k) o[sp->dfdp_indices[k]] += d->dv[k];
+        for (int r = 0; r < d->n; ++r)
+            if (!isfinite(o[r])) return 1; /* recoverable: CVODES cuts the step */
+    }
+    return 0;
+}
+#endif
+
 int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF_N_STATS],
                    double *t_fail, char *message, int message_len)
 {
@@ -86,8 +138,12 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     N_Vector yv = NULL, atol = NULL;
     SUNMatrix A = NULL;
     SUNLinearSolver LS = NULL;
+    const mf_sensitivities *sp = pb->sens && pb->sens->n_sens > 0 ? pb->sens : NULL;
+    int ns = sp ? sp->n_sens : 0;
+    N_Vector *ys = NULL;
+    double *scratch = NULL;
     mf_data d = {pb->rhs, pb->jac, pb->inputs, pb->p, pb->u, 0.0, 0.0, pb->indptr, pb->indices, n, pb->nnz,
-                 pb->bad_y, pb->bad_t, pb->bad_count};
+                 pb->bad_y, pb->bad_t, pb->bad_count, sp, NULL, NULL};
     if (pb->bad_count) *pb->bad_count = 0;
     memset(stats, 0, sizeof(long) * MF_N_STATS);
     message[0] = '\0';
@@ -114,6 +170,24 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     if (!A || !LS) { snprintf(message, message_len, "cannot create the KLU solver"); status = -1; goto done; }
     CHECK(CVodeSetLinearSolver(mem, LS, A), "CVodeSetLinearSolver");
     CHECK(CVodeSetJacFn(mem, jac_cb), "CVodeSetJacFn");
+    if (sp) {
+#ifdef MF_CVODES
+        scratch = (double *)malloc(sizeof(double) * ((size_t)(pb->nnz > 0 ? pb->nnz : 1) + (size_t)(sp->dfdp_nnz > 0 ? sp->dfdp_nnz : 1)));
+        ys = N_VCloneVectorArray(ns, yv);
+        if (!scratch || !ys) { snprintf(message, message_len, "cannot allocate the sensitivity vectors"); status = -1; goto done; }
+        d.jv = scratch;
+        d.dv = scratch + (pb->nnz > 0 ? pb->nnz : 1);
+        for (int i = 0; i < ns; ++i) memcpy(N_VGetArrayPointer(ys[i]), sp->s + (size_t)i * n, sizeof(double) * n);
+        CHECK(CVodeSensInit(mem, ns, sp->staggered ? CV_STAGGERED : CV_SIMULTANEOUS, fs_cb, ys), "CVodeSensInit");
+        CHECK(CVodeSetSensParams(mem, NULL, (sunrealtype *)sp->pbar, NULL), "CVodeSetSensParams");
+        CHECK(CVodeSensEEtolerances(mem), "CVodeSensEEtolerances");
+        CHECK(CVodeSetSensErrCon(mem, sp->error_control ? SUNTRUE : SUNFALSE), "CVodeSetSensErrCon");
+#else
+        snprintf(message, message_len, "this build of the CVODE backend has no sensitivities (built without CVODES)");
+        status = -1;
+        goto done;
+#endif
+    }
     CHECK(CVodeSetMaxNumSteps(mem, pb->max_steps), "CVodeSetMaxNumSteps");
     if (pb->max_step > 0) CHECK(CVodeSetMaxStep(mem, pb->max_step), "CVodeSetMaxStep");
     if (pb->max_order > 0) CHECK(CVodeSetMaxOrd(mem, pb->max_order), "CVodeSetMaxOrd");
@@ -123,6 +197,7 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     int k_out = 0;
     while (k_out < pb->n_out && pb->t_out[k_out] <= pb->edges[0]) {
         memcpy(y_out + (size_t)k_out * n, y, sizeof(double) * n);
+        if (sp) memcpy(sp->s_out + (size_t)k_out * ns * n, sp->s, sizeof(double) * (size_t)ns * n);
         ++k_out;
     }
     for (int s = 0; s + 1 < pb->n_edges; ++s) {
@@ -131,6 +206,9 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
         d.hi = b - 1e-9 * (b - a);
         if (pb->u_seg) memcpy(d.u, pb->u_seg + (size_t)s * pb->n_inputs, sizeof(double) * pb->n_inputs);
         if (s > 0) CHECK(CVodeReInit(mem, a, yv), "CVodeReInit");
+#ifdef MF_CVODES
+        if (s > 0 && sp) CHECK(CVodeSensReInit(mem, sp->staggered ? CV_STAGGERED : CV_SIMULTANEOUS, ys), "CVodeSensReInit");
+#endif
         CHECK(CVodeSetStopTime(mem, b), "CVodeSetStopTime");
         for (;;) {
             int has_out = k_out < pb->n_out && pb->t_out[k_out] <= b;
@@ -143,6 +221,16 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
                 status = 1;
                 goto segment_stats;
             }
+#ifdef MF_CVODES
+            if (sp && (has_out || tout >= b)) {
+                /* the sensitivities at t (= tout), kept in ys for the next segment's re-initialisation */
+                double tq;
+                CHECK(CVodeGetSens(mem, &tq, ys), "CVodeGetSens");
+                if (has_out)
+                    for (int i = 0; i < ns; ++i)
+                        memcpy(sp->s_out + ((size_t)k_out * ns + i) * n, N_VGetArrayPointer(ys[i]), sizeof(double) * n);
+            }
+#endif
             if (has_out) {
                 memcpy(y_out + (size_t)k_out * n, y, sizeof(double) * n);
                 ++k_out;
@@ -159,10 +247,21 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
             CVodeGetNumErrTestFails(mem, &v); stats[4] += v;
             CVodeGetNumNonlinSolvConvFails(mem, &v); stats[5] += v;
             stats[6] += 1;
+#ifdef MF_CVODES
+            if (sp) {
+                CVodeGetSensNumRhsEvals(mem, &v); stats[7] += v;
+                CVodeGetSensNumErrTestFails(mem, &v); stats[8] += v;
+            }
+#endif
         }
         if (status) goto done;
     }
 done:
+    if (ys) {
+        for (int i = 0; i < ns; ++i) memcpy(sp->s + (size_t)i * n, N_VGetArrayPointer(ys[i]), sizeof(double) * n);
+        N_VDestroyVectorArray(ys, ns);
+    }
+    free(scratch);
     if (LS) SUNLinSolFree(LS);
     if (A) SUNMatDestroy(A);
     if (mem) CVodeFree(&mem);

@@ -2,11 +2,28 @@
 #ifndef MF_CVODE_SOLVER_H
 #define MF_CVODE_SOLVER_H
 
-#define MF_N_STATS 7 /* steps, rhs, jac, lu setups, error-test fails, nonlinear fails, segments */
+#define MF_N_STATS 9 /* steps, rhs, jac, lu setups, error-test fails, nonlinear fails, segments,
+                        sensitivity rhs evaluations, sensitivity error-test fails */
 
 typedef void (*mf_rhs_fn)(double t, const double *y, const double *p, const double *u, double *dydt);
 typedef void (*mf_jac_fn)(double t, const double *y, const double *p, const double *u, double *jv);
 typedef void (*mf_inputs_fn)(double t, const double *p, double *u);
+typedef void (*mf_dfdp_fn)(double t, const double *y, const double *p, const double *u, double *dv);
+
+/* Forward sensitivities (built against CVODES, MF_CVODES defined): s_i = dy/dq_i for a parameter
+   (q_i = p[param[i]], ds/dt = J s + df/dp_i) or an initial value (param[i] = -1, ds/dt = J s). */
+typedef struct {
+    int n_sens;              /* 0: no sensitivities (the plain CVODE run) */
+    mf_dfdp_fn dfdp;         /* the kernel's d rate / d parameter, CSC over the parameters */
+    const int *dfdp_indptr, *dfdp_indices;
+    int dfdp_nnz;
+    const int *param;        /* n_sens: the parameter index, or -1 for an initial value */
+    const double *pbar;      /* n_sens: the scale of each q_i (its magnitude), for the error weights */
+    double *s;               /* n_sens x n: the initial sensitivities in, the last out */
+    double *s_out;           /* n_out x n_sens x n */
+    int staggered;           /* 0: simultaneous corrector, 1: staggered */
+    int error_control;       /* 1: the sensitivities take part in the local error test */
+} mf_sensitivities;
 
 typedef struct {
     mf_rhs_fn rhs;
@@ -31,7 +48,11 @@ typedef struct {
     double *bad_y;           /* out, n (or NULL): the last state at which the right-hand side was non-finite */
     double *bad_t;           /* out: its time */
     int *bad_count;          /* out: how many non-finite right-hand-side evaluations there were */
+    const mf_sensitivities *sens; /* NULL: none */
 } mf_problem;
+
+/* 1 if this build carries forward sensitivities (SUNDIALS' CVODES), else 0 (CVODE). */
+int mf_cvode_has_sensitivities(void);
 
 /* Returns 0 on success, 1 on an integration failure (message, t_fail set), -1 on a set-up error.
    y: initial state in, last state out; y_out: n_out x n. */

@@ -42,10 +42,36 @@ class CellResult(_ByName):
     inputs: np.ndarray
     parameters: np.ndarray
     stats: dict = field(default_factory=dict)
+    # forward sensitivities (simulate(sensitivities=...)): names of the parameters / states (initial values)
+    # and d state / d q at every output time, shape (n_times, n_sensitivities, n_states)
+    sensitivity_names: tuple = ()
+    state_sensitivities: np.ndarray | None = None
 
     @property
     def voi_name(self) -> str:
         return self.kernel.voi_name
+
+    def sensitivity(self, name: str, wrt: str) -> np.ndarray:
+        """d ``name`` / d ``wrt`` at every output time: ``name`` a state or an output, ``wrt`` one of
+        ``sensitivity_names`` (a parameter, or a state for its initial value)."""
+        if self.state_sensitivities is None:
+            raise KeyError("this result has no sensitivities: run simulate(..., sensitivities=[...])")
+        if wrt not in self.sensitivity_names:
+            raise KeyError(f"no sensitivity with respect to '{wrt}'; this result has "
+                           f"{', '.join(self.sensitivity_names)}")
+        i = self.sensitivity_names.index(wrt)
+        if name in self.state_names:
+            return self.state_sensitivities[:, i, self.state_names.index(name)].copy()
+        if name not in self.output_names:
+            raise KeyError(f"no state or output named '{name}'; sensitivities are of states and outputs")
+        k = self.output_names.index(name)
+        mod = self.kernel.module
+        q = self.kernel.parameter_names.index(wrt) if wrt in self.kernel.parameter_names else -1
+        out = np.empty(len(self.t))
+        for m in range(len(self.t)):
+            d_dy, d_dp = mod.output_derivatives(float(self.t[m]), self.states[m], self.parameters, self.inputs[m])
+            out[m] = d_dy[k] @ self.state_sensitivities[m, i] + (d_dp[k, q] if q >= 0 else 0.0)
+        return out
 
     @property
     def state_names(self) -> tuple:

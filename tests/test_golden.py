@@ -52,6 +52,11 @@ def test_golden_model_semantics(sources):
     assert m.inputs_default(1.5)[0] == 20.0 and m.inputs_default(2.0)[0] == 0.0
     assert m.TIME_BREAKPOINTS == (1.0, 2.0)
     assert m.outputs(0.0, y, np.array([g]), np.array([0.0]))[0] == pytest.approx(g * 0.3**4 * 12.0, rel=1e-14)
+    # df/dp and the output derivatives, by hand: dV/dt = i_stim - g n^4 (V - E), i_K = g n^4 (V - E)
+    assert m.dfdp(0.0, y, np.array([g]), np.array([0.0]))[:, 0] == pytest.approx([-0.3**4 * 12.0, 0.0], rel=1e-14)
+    d_dy, d_dp = m.output_derivatives(0.0, y, np.array([g]), np.array([0.0]))
+    assert d_dy[0] == pytest.approx([g * 0.3**4, 4 * g * 0.3**3 * 12.0], rel=1e-14)
+    assert d_dp[0, 0] == pytest.approx(0.3**4 * 12.0, rel=1e-14)
     # at the alpha_n singularity V = -55 the limit is 0.01*10 = 0.1
     f = m.rhs(0.0, np.array([-55.0, 0.0]), np.array([g]), np.array([0.0]))
     assert f[1] == pytest.approx(0.1, rel=1e-14)

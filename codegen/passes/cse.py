@@ -21,13 +21,15 @@ def eliminate_common_subexpressions(ir):
     n_def = len(definitions)
     exprs = [e for _, e in definitions] + list(ir.rates)
     if jac is not None:
-        exprs += list(jac.values)
+        exprs += list(jac.values) + list(jac.p_values) + list(jac.out_values)
     temps = sp.numbered_symbols("cse", real=True)
     replacements, reduced = sp.cse(exprs, symbols=temps, order="none")
     new_defs = list(replacements) + [(s, reduced[k]) for k, (s, _) in enumerate(definitions)]
     new_defs = topological_sort(new_defs, label=lambda s: s.name)
     rates = tuple(reduced[n_def:n_def + len(ir.rates)])
     if jac is not None:
-        values = tuple(reduced[n_def + len(ir.rates):])
-        jac = jac.__class__((), jac.rows, jac.cols, values)
+        k0 = n_def + len(ir.rates)
+        k1 = k0 + jac.nnz
+        k2 = k1 + jac.p_nnz
+        jac = jac.with_values(reduced[k0:k1], reduced[k1:k2], reduced[k2:])
     return ir.replace(assignments=tuple(new_defs), rates=rates, jacobian=jac)

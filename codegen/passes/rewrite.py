@@ -53,7 +53,7 @@ def rewrite_for_c(ir):
     rates = tuple(_opt(e) for e in ir.rates)
     jac = ir.jacobian
     if jac is not None:
-        jac = jac.__class__(tuple((s, _opt(e)) for s, e in jac.derivatives), jac.rows, jac.cols,
-                            tuple(_opt(e) for e in jac.values))
+        jac = jac.with_values([_opt(e) for e in jac.values], [_opt(e) for e in jac.p_values],
+                              [_opt(e) for e in jac.out_values], [(s, _opt(e)) for s, e in jac.derivatives])
     defaults = tuple(_opt(e) for e in ir.input_defaults)
     return ir.replace(assignments=assignments, rates=rates, jacobian=jac, input_defaults=defaults)

@@ -10,7 +10,17 @@ Kernel ABI (``P`` is the module prefix)::
     void P_jac_batch(int n, double t, const double *y, const double *p, const double *u, double *jv);
     void P_lu_factor_batch(int n, const double *gamma, const double *jv, double *lu);
     void P_lu_solve_batch(int n, const double *lu, double *x);
+    void P_dfdp(double t, const double *y, const double *p, const double *u, double *dv);
+    void P_dfdp_batch(int n, double t, const double *y, const double *p, const double *u, double *dv);
+    void P_output_derivatives(double t, const double *y, const double *p, const double *u, double *dv);
     extern const int P_jac_indptr[], P_jac_indices[];
+    extern const int P_dfdp_indptr[], P_dfdp_indices[], P_dout_indptr[], P_dout_indices[];
+
+``dfdp`` gives d rate / d parameter of the declared parameters in CSC order
+(``P_dfdp_indptr`` over parameters, ``P_dfdp_indices`` the rows), and
+``output_derivatives`` d output / d (states, parameters) in CSR order over the
+outputs (column ``j < N_STATES`` is state ``j``, ``N_STATES + k`` parameter
+``k``): the pieces of forward sensitivities and of output sensitivities.
 
 ``lu_factor_batch`` factorises ``I - gamma[c]*J`` of each cell (``jv`` from
 ``jac_batch``) into ``lu`` (LU_NNZ values per cell, SoA) by the static plan of
@@ -237,6 +247,9 @@ class KernelSource:
             f"void {p}_lu_solve_batch(int n, const double *restrict lu, double *restrict x)",
             f"void {p}_time_breakpoints(const double *p, double *out)",
             f"void {p}_intermediates({s}, double *out)",
+            f"void {p}_dfdp({s}, double *dv)",
+            f"void {p}_dfdp_batch({b}, double *restrict dv)",
+            f"void {p}_output_derivatives({s}, double *dv)",
         ]
 
     def header(self, banner: str) -> str:
@@ -250,6 +263,8 @@ class KernelSource:
             f"#define {self.prefix.upper()}_N_INPUTS {len(ir.inputs)}",
             f"#define {self.prefix.upper()}_N_OUTPUTS {len(ir.outputs)}",
             f"#define {self.prefix.upper()}_JAC_NNZ {nnz}",
+            f"#define {self.prefix.upper()}_DFDP_NNZ {ir.jacobian.p_nnz if ir.jacobian is not None else 0}",
+            f"#define {self.prefix.upper()}_DOUT_NNZ {ir.jacobian.out_nnz if ir.jacobian is not None else 0}",
             f"#define {self.prefix.upper()}_LU_NNZ {ir.lu.nnz if ir.lu is not None else 0}",
             f"#define {self.prefix.upper()}_N_TIME_BREAKPOINTS {len(ir.breakpoints)}",
             f"#define {self.prefix.upper()}_N_PERIODIC_BREAKPOINTS {len(ir.periodic_breakpoints)}",
@@ -257,8 +272,21 @@ class KernelSource:
         ]
         lines += [sig + ";" for sig in self.signatures()]
         lines += [f"extern const int {self.prefix}_jac_indptr[{ir.n_states + 1}];",
-                  f"extern const int {self.prefix}_jac_indices[{max(nnz, 1)}];", "", "#endif", ""]
+                  f"extern const int {self.prefix}_jac_indices[{max(nnz, 1)}];"]
+        for name, ptr, idx in self._sensitivity_patterns():
+            lines += [f"extern const int {self.prefix}_{name}_indptr[{len(ptr)}];",
+                      f"extern const int {self.prefix}_{name}_indices[{len(idx)}];"]
+        lines += ["", "#endif", ""]
         return "\n".join(lines)
+
+    def _sensitivity_patterns(self):
+        """(name, pointers, indices) of df/dp (CSC over parameters) and d output/d(y, p) (CSR over outputs)."""
+        ir, jac = self.ir, self.ir.jacobian
+        n_p, n_o = len(ir.parameters), len(ir.outputs)
+        if jac is None:
+            return [("dfdp", [0] * (n_p + 1), [0]), ("dout", [0] * (n_o + 1), [0])]
+        return [("dfdp", jac.pointers(jac.p_cols, n_p), list(jac.p_rows) or [0]),
+                ("dout", jac.pointers(jac.out_rows, n_o), list(jac.out_cols) or [0])]
 
     def source(self, banner: str, header_name: str) -> str:
         ir = self.ir
@@ -270,6 +298,9 @@ class KernelSource:
         indices = list(jac.cols) if jac is not None and nnz else [0]
         out.append(f"const int {self.prefix}_jac_indptr[{ir.n_states + 1}] = {{{', '.join(map(str, indptr))}}};")
         out.append(f"const int {self.prefix}_jac_indices[{max(nnz, 1)}] = {{{', '.join(map(str, indices))}}};")
+        for name, ptr, idx in self._sensitivity_patterns():
+            out.append(f"const int {self.prefix}_{name}_indptr[{len(ptr)}] = {{{', '.join(map(str, ptr))}}};")
+            out.append(f"const int {self.prefix}_{name}_indices[{len(idx)}] = {{{', '.join(map(str, idx))}}};")
         out.append("")
         out += self._emit_nla()
 
@@ -289,6 +320,13 @@ class KernelSource:
         inter = [(f"out[{k}]", sym) for k, (sym, _) in enumerate(ir.assignments)]
         out += ["/* every named intermediate, in dependency order: what a failure report looks through */",
                 "MF_RARELY_CALLED"] + self._emit(sig[9], inter, False)
+        pv = list(jac.p_values) if jac is not None else []
+        ov = list(jac.out_values) if jac is not None else []
+        out += ["/* d rate / d parameter (CSC over the declared parameters): forward sensitivities */"]
+        out += self._emit(sig[10], [(f"dv[{k}]", e) for k, e in enumerate(pv)], False)
+        out += self._emit(sig[11], [(f"dv[{k}*n + c]", e) for k, e in enumerate(pv)], True)
+        out += ["/* d output / d (states, parameters) (CSR over the outputs) */"]
+        out += self._emit(sig[12], [(f"dv[{k}]", e) for k, e in enumerate(ov)], False)
         return "\n".join(out) + "\n"
 
     def _emit_lu(self, factor_sig, solve_sig):

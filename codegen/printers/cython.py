@@ -34,6 +34,9 @@ cdef extern from "{header}" nogil:
     void {p}_lu_solve_batch(int n, const double *lu, double *x)
     void {p}_time_breakpoints(const double *p, double *out)
     void {p}_intermediates(double t, const double *y, const double *p, const double *u, double *out)
+    void {p}_dfdp(double t, const double *y, const double *p, const double *u, double *dv)
+    void {p}_dfdp_batch(int n, double t, const double *y, const double *p, const double *u, double *dv)
+    void {p}_output_derivatives(double t, const double *y, const double *p, const double *u, double *dv)
     const int {p}_jac_indptr[]
     const int {p}_jac_indices[]
 
@@ -73,7 +76,19 @@ LU_NNZ = {lu_nnz}
 LU_ORDER = tuple(METADATA["lu_order"])
 JAC_INDPTR = _np.array(METADATA["jac_indptr"], dtype=_np.int32)
 JAC_INDICES = _np.array(METADATA["jac_indices"], dtype=_np.int32)
-for _a in (JAC_INDPTR, JAC_INDICES):
+# d rate / d parameter, CSC over the parameters: rows DFDP_INDICES[DFDP_INDPTR[k]:DFDP_INDPTR[k + 1]]
+DFDP_NNZ = {dfdp_nnz}
+DFDP_INDPTR = _np.array(METADATA["dfdp_indptr"], dtype=_np.int32)
+DFDP_INDICES = _np.array(METADATA["dfdp_indices"], dtype=_np.int32)
+# d output / d (states, parameters), CSR over the outputs; column j < N_STATES is a state, else a parameter
+DOUT_NNZ = {dout_nnz}
+DOUT_INDPTR = _np.array(METADATA["dout_indptr"], dtype=_np.int32)
+DOUT_INDICES = _np.array(METADATA["dout_indices"], dtype=_np.int32)
+# parameters whose sensitivity the generated df/dp does not carry whole: they move a time breakpoint of the
+# model's own equations, or enter an input's built-in equation (a stimulus written into the model)
+PARAMETERS_IN_BREAKPOINTS = tuple(METADATA["parameters_in_breakpoints"])
+PARAMETERS_IN_INPUT_DEFAULTS = {{k: tuple(v) for k, v in METADATA["parameters_in_input_defaults"].items()}}
+for _a in (JAC_INDPTR, JAC_INDICES, DFDP_INDPTR, DFDP_INDICES, DOUT_INDPTR, DOUT_INDICES):
     _a.setflags(write=False)
 _INITIAL = _np.array([v["initial"] for v in METADATA["states"]], dtype=float)
 _DEFAULT_P = _np.array([v["default"] for v in METADATA["parameters"]], dtype=float)
@@ -299,6 +314,59 @@ def time_breakpoints(const double[::1] p):
     return finite, periodic
 
 
+def dfdp_values(double t, const double[::1] y, const double[::1] p=_DEFAULT_P, const double[::1] u=_ZERO_U, out=None):
+    """The DFDP_NNZ nonzero values of d rate / d parameter in CSC order (DFDP_INDPTR, DFDP_INDICES)."""
+    _check(y, N_STATES, "y"); _check(p, N_PARAMETERS, "p"); _check(u, N_INPUTS, "u")
+    if out is None:
+        out = _np.empty(DFDP_NNZ)
+    cdef double[::1] o = out
+    _check(o, DFDP_NNZ, "out")
+    if DFDP_NNZ == 0:
+        return out
+    with nogil:
+        {p}_dfdp(t, &y[0], &p[0], &u[0] if {n_inputs} else NULL, &o[0])
+    return out
+
+
+def dfdp(double t, const double[::1] y, const double[::1] p=_DEFAULT_P, const double[::1] u=_ZERO_U):
+    """d rate / d parameter as a dense (N_STATES, N_PARAMETERS) array."""
+    values = dfdp_values(t, y, p, u)
+    out = _np.zeros((N_STATES, N_PARAMETERS))
+    for k in range(N_PARAMETERS):
+        rows = DFDP_INDICES[DFDP_INDPTR[k]:DFDP_INDPTR[k + 1]]
+        out[rows, k] = values[DFDP_INDPTR[k]:DFDP_INDPTR[k + 1]]
+    return out
+
+
+def dfdp_batch(double t, const double[:, ::1] y, const double[:, ::1] p, const double[:, ::1] u, out=None):
+    """df/dp values of n cells, shape (DFDP_NNZ, n)."""
+    cdef int n = _batch_shapes(y, p, u)
+    if out is None:
+        out = _np.empty((DFDP_NNZ, n))
+    cdef double[:, ::1] o = out
+    _check_rows(o, DFDP_NNZ, n, "out")
+    if n == 0 or DFDP_NNZ == 0:
+        return out
+    with nogil:
+        {p}_dfdp_batch(n, t, &y[0, 0], &p[0, 0], &u[0, 0] if {n_inputs} else NULL, &o[0, 0])
+    return out
+
+
+def output_derivatives(double t, const double[::1] y, const double[::1] p=_DEFAULT_P, const double[::1] u=_ZERO_U):
+    """(d outputs / d states (N_OUTPUTS, N_STATES), d outputs / d parameters (N_OUTPUTS, N_PARAMETERS)), dense."""
+    _check(y, N_STATES, "y"); _check(p, N_PARAMETERS, "p"); _check(u, N_INPUTS, "u")
+    values = _np.empty(max(DOUT_NNZ, 1))
+    cdef double[::1] o = values
+    if DOUT_NNZ:
+        with nogil:
+            {p}_output_derivatives(t, &y[0] if {n_states} else NULL, &p[0] if {n_params} else NULL,
+                                   &u[0] if {n_inputs} else NULL, &o[0])
+    full = _np.zeros((N_OUTPUTS, N_STATES + N_PARAMETERS))
+    for i in range(N_OUTPUTS):
+        full[i, DOUT_INDICES[DOUT_INDPTR[i]:DOUT_INDPTR[i + 1]]] = values[DOUT_INDPTR[i]:DOUT_INDPTR[i + 1]]
+    return full[:, :N_STATES].copy(), full[:, N_STATES:].copy()
+
+
 def c_functions():
     """The raw C kernels as PyCapsules named ``myoforge.<kernel>``, for C-level integrators."""
     return {{
@@ -310,6 +378,9 @@ def c_functions():
         "jac_batch": PyCapsule_New(<void *>{p}_jac_batch, b"myoforge.jac_batch", NULL),
         "lu_factor_batch": PyCapsule_New(<void *>{p}_lu_factor_batch, b"myoforge.lu_factor_batch", NULL),
         "lu_solve_batch": PyCapsule_New(<void *>{p}_lu_solve_batch, b"myoforge.lu_solve_batch", NULL),
+        "dfdp": PyCapsule_New(<void *>{p}_dfdp, b"myoforge.dfdp", NULL),
+        "dfdp_batch": PyCapsule_New(<void *>{p}_dfdp_batch, b"myoforge.dfdp_batch", NULL),
+        "output_derivatives": PyCapsule_New(<void *>{p}_output_derivatives, b"myoforge.output_derivatives", NULL),
     }}
 '''
 
@@ -330,6 +401,16 @@ def metadata(ir, generator: str) -> dict:
         "outputs": [{"name": v.qname, "units": v.units} for v in ir.outputs],
         "jac_indptr": indptr,
         "jac_indices": list(jac.cols) if jac is not None else [],
+        "dfdp_indptr": jac.pointers(jac.p_cols, len(ir.parameters)) if jac is not None else [0] * (len(ir.parameters) + 1),
+        "dfdp_indices": list(jac.p_rows) if jac is not None else [],
+        "dout_indptr": jac.pointers(jac.out_rows, len(ir.outputs)) if jac is not None else [0] * (len(ir.outputs) + 1),
+        "dout_indices": list(jac.out_cols) if jac is not None else [],
+        # of the model's own switches (owner -1); an input's switches go with its built-in equation below
+        "parameters_in_breakpoints": _parameters_in(
+            ir, [b for b, o in zip(ir.breakpoints, ir.breakpoint_owners) if o == -1]
+            + [e for pair, o in zip(ir.periodic_breakpoints, ir.periodic_owners) if o == -1 for e in pair]),
+        "parameters_in_input_defaults": {v.qname: _parameters_in(ir, [d]) for v, d in zip(ir.inputs, ir.input_defaults)
+                                         if d is not None and _parameters_in(ir, [d])},
         "time_breakpoints": finite,
         "periodic_time_breakpoints": [list(x) for x in periodic],
         "time_breakpoint_owners": list(ir.breakpoint_owners),
@@ -342,6 +423,16 @@ def metadata(ir, generator: str) -> dict:
         "role_candidates": {k: [list(c) for c in v] for k, v in ir.role_candidates.items()},
         "role_notes": list(ir.role_notes),
     }
+
+
+def _parameters_in(ir, exprs) -> list:
+    """The declared parameters that appear in ``exprs`` (sympy expressions or numbers)."""
+    import sympy as sp
+
+    found = set()
+    for e in exprs:
+        found |= sp.sympify(e).free_symbols
+    return [v.qname for v in ir.parameters if v.symbol in found]
 
 
 def wrapper_source(ir, prefix: str, header: str, banner: str, generator: str) -> str:
@@ -357,5 +448,7 @@ def wrapper_source(ir, prefix: str, header: str, banner: str, generator: str) ->
         n_inputs=len(ir.inputs),
         n_outputs=len(ir.outputs),
         nnz=ir.jacobian.nnz if ir.jacobian is not None else 0,
+        dfdp_nnz=ir.jacobian.p_nnz if ir.jacobian is not None else 0,
+        dout_nnz=ir.jacobian.out_nnz if ir.jacobian is not None else 0,
         lu_nnz=ir.lu.nnz if ir.lu is not None else 0,
     )

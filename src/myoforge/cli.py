@@ -9,6 +9,7 @@
     myoforge check DIR... [--jobs N] [--timeout S] [--report out.jsonl]
     myoforge build-muscle CONFIG.toml --out DIR [--plot-units 1,5,10]
     myoforge simulate-muscle CONFIG.toml --out DIR [--resume] [--processes N] [--murf-cache DIR]   (mpiexec -n N ... --mpi)
+    myoforge fit MODEL --target trace.csv --parameter C/V [--parameter C/V]... [--bound C/V=LO:HI] [--save fit.toml]
     myoforge compare-force A.csv B.csv
     myoforge cache info | clean [--all]
 
@@ -241,6 +242,58 @@ def _cmd_simulate_cell(args):
         plot_cell(result, path, variables=args.plot_states or None)
 
     return _write_outputs(args, result.to_csv if str(args.save).lower().endswith(".csv") else result.to_npz, plot)
+
+
+def _bound(text):
+    """--bound C/V=LO:HI"""
+    name, sep, rng = text.partition("=")
+    lo, sep2, hi = rng.partition(":")
+    if not sep or not sep2 or not name.strip():
+        raise argparse.ArgumentTypeError(f"expected C/V=LO:HI, got {text!r}")
+    try:
+        b = (float(lo) if lo.strip() else -math.inf, float(hi) if hi.strip() else math.inf)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the bounds in {text!r} are not numbers") from None
+    if any(math.isnan(v) for v in b) or not b[0] < b[1]:
+        raise argparse.ArgumentTypeError(f"need LO < HI, got {text!r}")
+    return name.strip(), b
+
+
+def _cmd_fit(args):
+    from myoforge.runtime import parse_protocol
+    from myoforge.runtime.fit import fit, read_target_csv
+    from myoforge.runtime.io import atomic_write, checked_target
+
+    if not args.parameter or args.parameter == ["all"]:
+        raise ValueError("--parameter: name at least one parameter (or state, for its initial value) to fit")
+    if args.save:
+        checked_target(args.save, (".toml",), "--save")
+    fitted = [n for n in args.parameter if n != "all"]
+    cellml = args.model.endswith(".cellml") or Path(args.model).exists()
+    compiled = [n for n in args.parameter] if cellml else []
+    kernel = _load_kernel(args.model, (args.input, compiled, args.output), args.strict, args.parameter_file,
+                          args.missing_values, _role_args(args))
+    target = read_target_csv(args.target, args.fit_variable or None)
+    inputs = {}
+    if args.protocol and args.protocol != "builtin":
+        if not kernel.input_names:
+            raise ValueError(f"{kernel.name} has no inputs for --protocol to drive")
+        inputs[args.protocol_input or kernel.input_names[0]] = parse_protocol(args.protocol)
+    bounds = dict(args.bound or [])
+    unknown = set(bounds) - set(fitted)
+    if unknown:
+        raise ValueError(f"--bound: '{sorted(unknown)[0]}' is not among the fitted --parameter names")
+    print(f"fitting {', '.join(fitted)} of {kernel.name} to {', '.join(target.traces)} from {args.target}")
+    result = fit(kernel, target, fitted, bounds=bounds, log_scale=not args.linear, inputs=inputs, rtol=args.rtol,
+                 atol=args.atol, max_iterations=args.max_iterations)
+    print(result.summary())
+    if args.save:
+        lines = [f"# fitted by myoforge fit to {args.target}: cost {result.cost:.6g}, {result.message}", "[values]"]
+        lines += [f'"{n}" = {v!r}' for n, v in result.values.items()]
+        text = "\n".join(lines) + "\n"
+        written = atomic_write(checked_target(args.save, (".toml",), "--save"), lambda f: f.write(text), text=True)
+        print(f"saved {written}")
+    return 0 if result.success else 1
 
 
 def _cmd_simulate_fibre(args):
@@ -478,6 +531,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="read and write MURF intervals here, so that runs with the same firing histories "
                         "(e.g. the same recruitment on another mesh) reuse them")
     s.set_defaults(func=_cmd_simulate_muscle)
+
+    s = sub.add_parser("fit", help="least-squares fit of parameters to target traces (sensitivity Jacobian)")
+    s.add_argument("model", help="bundled model name or a CellML file")
+    s.add_argument("--target", required=True, metavar="CSV",
+                   help="time column, then one column per state or output, headed by its name (as --save writes)")
+    s.add_argument("--fit-variable", action="append", default=[], metavar="C/V",
+                   help="fit to this target column only; repeatable (default: every column)")
+    s.add_argument("--bound", action="append", type=_bound, default=[], metavar="C/V=LO:HI",
+                   help="bounds of a fitted parameter; repeatable (default: positive on the log scale)")
+    s.add_argument("--linear", action="store_true", help="fit on a linear scale (default: log scale, positive)")
+    s.add_argument("--protocol", default="builtin", help="as simulate-cell's")
+    s.add_argument("--protocol-input", default=None)
+    s.add_argument("--rtol", type=_number("positive"), default=1e-8)
+    s.add_argument("--atol", type=_number("positive"), default=1e-10)
+    s.add_argument("--max-iterations", type=_number("positive", integer=True), default=50)
+    s.add_argument("--save", default=None, metavar="TOML", help="write the fitted values as a parameter file")
+    _roles(s)
+    s.set_defaults(func=_cmd_fit)
 
     s = sub.add_parser("compare-force", help="R^2 of each trace's 6th-order fit and their RMS difference")
     s.add_argument("a", metavar="A.csv")
