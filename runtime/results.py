@@ -102,6 +102,9 @@ class CellResult(_ByName):
                       input_names=np.array(k.input_names), parameter_names=np.array(k.parameter_names),
                       units=np.array([self.units(n) for n in self.names()]), names=np.array(self.names()),
                       model=np.array(k.name), voi_name=np.array(k.voi_name), stats=np.array(json.dumps(self.stats, default=str)))
+        if self.state_sensitivities is not None:
+            arrays.update(sensitivity_names=np.array(self.sensitivity_names),
+                          state_sensitivities=self.state_sensitivities)
         return atomic_write(checked_target(path, (".npz",)), lambda f: np.savez(f, **arrays))
 
     def to_csv(self, path) -> "Path":
@@ -155,9 +158,20 @@ class SavedResult(_ByName):
     parameter_names: tuple
     unit_of: dict
     stats: dict
+    sensitivity_names: tuple = ()
+    state_sensitivities: np.ndarray | None = None  # (n_times, n_sensitivities, n_states), if the run had them
 
     def units(self, name: str) -> str:
         return self.unit_of[name]
+
+    def sensitivity(self, name: str, wrt: str) -> np.ndarray:
+        """d state / d ``wrt`` as saved (outputs' sensitivities need the kernel: re-run, or use CellResult)."""
+        if self.state_sensitivities is None or wrt not in self.sensitivity_names:
+            raise KeyError(f"no saved sensitivity with respect to '{wrt}' (saved: "
+                           f"{', '.join(self.sensitivity_names) or 'none'})")
+        if name not in self.state_names:
+            raise KeyError(f"no state named '{name}' (saved sensitivities are of the states)")
+        return self.state_sensitivities[:, self.sensitivity_names.index(wrt), self.state_names.index(name)]
 
 
 def load_result(path) -> SavedResult:
@@ -171,4 +185,6 @@ def load_result(path) -> SavedResult:
             state_names=tuple(str(n) for n in z["state_names"]), output_names=tuple(str(n) for n in z["output_names"]),
             input_names=tuple(str(n) for n in z["input_names"]),
             parameter_names=tuple(str(n) for n in z["parameter_names"]),
-            unit_of=dict(zip(names, (str(u) for u in z["units"]))), stats=json.loads(str(get("stats", "{}"))))
+            unit_of=dict(zip(names, (str(u) for u in z["units"]))), stats=json.loads(str(get("stats", "{}"))),
+            sensitivity_names=tuple(str(n) for n in get("sensitivity_names", [])),
+            state_sensitivities=get("state_sensitivities", None))

@@ -120,7 +120,8 @@ def plan_sensitivities(kernel, names, p, y0, proto_list, backend="auto", method=
             if "/" in name:
                 hint = (" (a constant the generator folded: compile the model with it among parameters=[...], "
                         "or parameters='all' / --all-parameters)")
-            raise SensitivityError(f"{kernel.name}: '{name}' is neither a parameter nor a state of this kernel"
+            raise SensitivityError(f"{kernel.name}: no sensitivity to '{name}': neither a parameter nor a state "
+                                   "of this kernel"
                                    f"{hint}; parameters: {', '.join(kernel.parameter_names) or 'none'}")
     return SensitivityPlan(tuple(names), np.array(param, dtype=np.int32), np.array(pbar, dtype=float), s0,
                            method, bool(error_control))

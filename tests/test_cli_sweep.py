@@ -18,6 +18,7 @@ SMALL = str(HERE / "models" / "hh_small.cellml")
 
 CELL = ["simulate-cell", "shorten_fast", "--duration", "5"]
 FIBRE = ["simulate-fibre", "--duration", "1", "--length", "2"]
+FIT = ["fit", "shorten_fast", "--target", "t.csv", "--parameter", "wal_environment/g_K_bar"]
 BAD = [
     (CELL, "--atol", "inf"), (CELL, "--atol", "-1"), (CELL, "--atol", "x"), (CELL, "--rtol", "nan"),
     (CELL, "--rtol", "0"), (CELL, "--dt-out", "-1"), (CELL, "--dt-out", "0"), (CELL, "--dt-out", "1e-12"),
@@ -31,6 +32,9 @@ BAD = [
     (FIBRE, "--stimulus", "x"), (FIBRE, "--save", "out.csv"),
     (["check", "."], "--duration", "-1"), (["check", "."], "--timeout", "0"), (["check", "."], "--jobs", "0"),
     (["check", "."], "--jobs", "1.5"),
+    (CELL, "--sensitivity", "wal_environment/g_IR_bar"), (FIT, "--bound", "x"),
+    (FIT, "--bound", "wal_environment/g_K_bar=5:1"), (FIT, "--max-iterations", "0"), (FIT, "--rtol", "nan"),
+    (FIT, "--atol", "-1"),
 ]
 
 

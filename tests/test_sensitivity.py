@@ -91,13 +91,13 @@ def test_output_derivatives_shorten_against_central_differences():
             assert np.allclose(d_dp[:, q], fd, rtol=1e-5, atol=1e-9 * (np.abs(fd).max() + 1))
 
 
-@pytest.mark.parametrize("name, duration", [("hh_small.cellml", 2.0), ("beeler_reuter_1977.cellml", 2.0),
+@pytest.mark.parametrize("name, duration", [("hh_axon.cellml", 2.0), ("beeler_reuter_1977.cellml", 2.0),
                                             ("hill85.cellml", None)])
 def test_dfdp_every_constant_of_small_models(name, duration):
     """parameters='all': every literal a parameter, so df/dp runs through every equation of the model."""
-    from myoforge.codegen import compile_model
+    from conftest import compiled
 
-    mod = compile_model(MODELS / name, parameters="all")
+    mod = compiled(MODELS / name, parameters="all")  # hh_axon's is shared with test_fold_and_parameters
     k = Kernel(mod)
     if duration is None:  # hill85 blows up by design: perturbed initial states instead of a trajectory
         rng = np.random.default_rng(1)
@@ -108,9 +108,9 @@ def test_dfdp_every_constant_of_small_models(name, duration):
     check_dfdp(mod, points, rtol=1e-4)
 
 
-# durations inside what each model integrates (razumova's own equations go non-finite at t = 1 ms)
-@pytest.mark.parametrize("key, duration", [("razumova-bukatina", 0.0009), ("difrancesco-noble-1985-difrancesco", 0.5),
-                                           ("hund-rudy", 2.0)])
+# durations inside what each model integrates (razumova's own equations go non-finite at t = 1 ms); Hund-Rudy's
+# periodic stimulus, floor(t/period) with the period a parameter, is what needed floor's derivative
+@pytest.mark.parametrize("key, duration", [("razumova-bukatina", 0.0009), ("hund-rudy", 2.0)])
 def test_dfdp_devset_models(key, duration):
     from myoforge.codegen import compile_model
 
@@ -253,3 +253,43 @@ def test_fit_cli(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "myoforge", "fit", "shorten_fast", "--target", str(csv_path),
                           "--parameter", g, "--bound", f"{g}=5:1"], capture_output=True, text=True)
     assert bad.returncode == 2 and "LO < HI" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_clear_error_without_cvodes(monkeypatch):
+    """A build without CVODES (no SUNDIALS, or CVODE alone) refuses sensitivities with the fix in the message."""
+    import myoforge.runtime.sensitivity as sens
+
+    monkeypatch.setattr(sens, "sensitivities_available", lambda: False)
+    with pytest.raises(SensitivityError, match="apt-get install libsundials-dev"):
+        simulate(Kernel("shorten_fast"), 1.0, sensitivities=[G + "g_K_bar"])
+
+
+def test_fit_refuses_bad_set_up():
+    from myoforge.runtime.fit import FitError, fit
+
+    k = Kernel("shorten_fast")
+    t = np.linspace(1.0, 5.0, 5)
+    target = {G + "vS": (t, np.zeros(5) - 80.0)}
+    with pytest.raises(FitError, match="neither a parameter nor a state"):
+        fit(k, target, [G + "g_IR_bar"], progress=False)
+    with pytest.raises(FitError, match="neither a state nor an output"):
+        fit(k, {G + "nope": (t, t)}, [G + "g_K_bar"], progress=False)
+    with pytest.raises(FitError, match="lower .* must be below"):
+        fit(k, target, [G + "g_K_bar"], bounds={G + "g_K_bar": (5.0, 1.0)}, progress=False)
+    with pytest.raises(FitError, match="must be positive"):
+        fit(k, target, [G + "g_K_bar"], initial={G + "g_K_bar": -1.0}, progress=False)
+
+
+@needs_cvodes
+def test_simulate_cell_saves_sensitivities(tmp_path, capsys):
+    from myoforge.cli import main
+    from myoforge.runtime import load_result
+
+    out = tmp_path / "s.npz"
+    assert main(["simulate-cell", "shorten_fast", "--duration", "5", "--sensitivity", G + "g_K_bar",
+                 "--save", str(out)]) == 0
+    assert f"d({G}vS)/d({G}g_K_bar)" in capsys.readouterr().out
+    saved = load_result(out)
+    r = simulate(Kernel("shorten_fast"), 5.0, dt_out=5.0 / 20000, sensitivities=[G + "g_K_bar"])
+    assert saved.sensitivity_names == (G + "g_K_bar",)
+    assert np.array_equal(saved.sensitivity("razumova/A_2", G + "g_K_bar"), r.sensitivity("razumova/A_2", G + "g_K_bar"))

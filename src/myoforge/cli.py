@@ -233,9 +233,18 @@ def _cmd_simulate_cell(args):
                              + (f"; did you mean {', '.join(close)}?" if close else ""))
     dt_out = args.dt_out or args.duration / 20000.0
     result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
-                      atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True)
+                      atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True,
+                      sensitivities=args.sensitivity or None)
     a2 = kernel.roles.get("crossbridge_a2", {}).get("name")
     print(result.summary(extra=a2))
+    if args.sensitivity:
+        v = kernel.membrane_potential() or kernel.state_names[0]
+        for name in args.sensitivity:
+            s = result.sensitivity(v, name)
+            print(f"  d({v})/d({name}): largest magnitude {np.max(np.abs(s)):.4g} at t = "
+                  f"{result.t[int(np.argmax(np.abs(s)))]:.4g}; at the end {s[-1]:.4g}")
+        if args.save and str(args.save).lower().endswith(".csv"):
+            print("  (the sensitivities are saved in .npz files only)")
     def plot(path):
         from myoforge.runtime.plot import plot_cell
 
@@ -474,6 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="C/V,C/V", help="what --plot shows, one panel each (states, outputs or inputs; default: "
                                            "the membrane potential and A_2 where declared)")
     s.add_argument("--save", default=None, metavar="NPZ|CSV")
+    s.add_argument("--sensitivity", action="append", default=[], metavar="C/V",
+                   help="forward sensitivity to this parameter (or a state's initial value), on CVODES; repeatable; "
+                        "saved in --save out.npz")
     _roles(s)
     s.set_defaults(func=_cmd_simulate_cell)
 
