@@ -24,7 +24,7 @@ def _find_include(*names):
     return None
 
 
-def cvode_extension():
+def cvode_extension(abi_dir):
     """The optional CVODE + KLU backend, if SUNDIALS (with KLU) is installed (Debian: libsundials-dev)."""
     sundials = _find_include("cvode/cvode.h", "sunlinsol/sunlinsol_klu.h")
     klu = _find_include("suitesparse/klu.h")
@@ -39,7 +39,7 @@ def cvode_extension():
     return Extension(
         "myoforge.runtime._cvode",
         ["runtime/_cvode.pyx", "runtime/cvode_solver.c"],
-        include_dirs=["runtime", sundials, os.path.join(klu, "suitesparse")],
+        include_dirs=["runtime", abi_dir, sundials, os.path.join(klu, "suitesparse")],
         libraries=["sundials_cvodes" if cvodes else "sundials_cvode", "sundials_nvecserial",
                    "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"],
         define_macros=[("MF_CVODES", "1")] if cvodes else [],
@@ -51,10 +51,12 @@ class BuildKernels(build_ext):
     def run(self):
         from Cython.Build import cythonize
 
-        from build_hooks.bundled import generate_bundled, generate_material, load_codegen
+        from build_hooks.bundled import generate_abi, generate_bundled, generate_material, load_codegen
 
         codegen = load_codegen()
         gen_dir = os.path.join(os.path.abspath(self.build_temp), "myoforge-generated")
+        # the kernels' function types for the runtime's integrators, from codegen/abi.py (never copied by hand)
+        abi_dir = generate_abi(os.path.join(gen_dir, "abi"))
         exts = []
         for name, sources in generate_bundled(gen_dir):
             exts.append(Extension(
@@ -72,12 +74,12 @@ class BuildKernels(build_ext):
         ))
         exts.append(Extension(
             "myoforge.runtime._batch", ["runtime/_batch.pyx", "runtime/batch_solver.c"],
-            include_dirs=["runtime"], extra_compile_args=["-O2"],
+            include_dirs=["runtime", abi_dir], extra_compile_args=["-O2"],
         ))
-        cvode = cvode_extension()
+        cvode = cvode_extension(abi_dir)
         if cvode is not None:
             exts.append(cvode)
-        self.extensions = cythonize(exts, language_level=3, quiet=True,
+        self.extensions = cythonize(exts, language_level=3, quiet=True, include_path=[abi_dir],
                                     build_dir=os.path.join(gen_dir, "cython"))
         for ext in self.extensions:  # what setuptools' finalize_options does per extension
             ext._full_name = self.get_ext_fullname(ext.name)

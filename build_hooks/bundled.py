@@ -64,6 +64,22 @@ def generate_bundled(out_dir: Path) -> list[tuple[str, list[str]]]:
     return out
 
 
+def generate_abi(out_dir) -> str:
+    """Write ``kernel_abi.h`` and ``kernel_abi.pxd`` (codegen/abi.py: the kernels' function types, for the
+    runtime's C integrators and their wrappers) into ``out_dir``; return the folder."""
+    import importlib
+
+    load_codegen()
+    abi = importlib.import_module("myoforge.codegen.abi")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name, text in (("kernel_abi.h", abi.runtime_header()), ("kernel_abi.pxd", abi.runtime_pxd())):
+        path = out_dir / name
+        if not path.exists() or path.read_text() != text:  # unchanged: no rebuild of what includes it
+            path.write_text(text)
+    return str(out_dir)
+
+
 def generate_material(out_dir) -> str:
     """Write the mechanics' material kernel (codegen/material.py) into ``out_dir``; return the .c path."""
     import hashlib

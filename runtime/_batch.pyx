@@ -4,16 +4,14 @@ import numpy as np
 
 from cpython.pycapsule cimport PyCapsule_GetPointer
 
+from kernel_abi cimport mf_jac_batch_fn, mf_lu_factor_batch_fn, mf_lu_solve_batch_fn, mf_rhs_batch_fn
+
 cdef extern from "batch_solver.h" nogil:
-    ctypedef void (*mf_rhs_batch_fn)(int, double, const double *, const double *, const double *, double *)
-    ctypedef void (*mf_jac_batch_fn)(int, double, const double *, const double *, const double *, double *)
-    ctypedef void (*mf_lu_factor_fn)(int, const double *, const double *, double *)
-    ctypedef void (*mf_lu_solve_fn)(int, const double *, double *)
     ctypedef struct mf_batch_kernel:
         mf_rhs_batch_fn rhs
         mf_jac_batch_fn jac
-        mf_lu_factor_fn factor
-        mf_lu_solve_fn solve
+        mf_lu_factor_batch_fn factor
+        mf_lu_solve_batch_fn solve
         int ns, np, ni, nnz, lunnz
     ctypedef struct mf_implicit_opts:
         int method
@@ -66,8 +64,8 @@ cdef class BatchStepper:
         self.k.rhs = <mf_rhs_batch_fn>PyCapsule_GetPointer(caps["rhs_batch"], b"myoforge.rhs_batch")
         self.k.jac = <mf_jac_batch_fn>PyCapsule_GetPointer(caps["jac_batch"], b"myoforge.jac_batch")
         if method != "heun":
-            self.k.factor = <mf_lu_factor_fn>PyCapsule_GetPointer(caps["lu_factor_batch"], b"myoforge.lu_factor_batch")
-            self.k.solve = <mf_lu_solve_fn>PyCapsule_GetPointer(caps["lu_solve_batch"], b"myoforge.lu_solve_batch")
+            self.k.factor = <mf_lu_factor_batch_fn>PyCapsule_GetPointer(caps["lu_factor_batch"], b"myoforge.lu_factor_batch")
+            self.k.solve = <mf_lu_solve_batch_fn>PyCapsule_GetPointer(caps["lu_solve_batch"], b"myoforge.lu_solve_batch")
         else:
             self.k.factor = NULL
             self.k.solve = NULL

@@ -4,11 +4,9 @@ import numpy as np
 
 from cpython.pycapsule cimport PyCapsule_GetPointer
 
+from kernel_abi cimport mf_dfdp_fn, mf_inputs_default_fn, mf_jac_fn, mf_rhs_fn
+
 cdef extern from "cvode_solver.h" nogil:
-    ctypedef void (*mf_rhs_fn)(double, const double *, const double *, const double *, double *)
-    ctypedef void (*mf_jac_fn)(double, const double *, const double *, const double *, double *)
-    ctypedef void (*mf_inputs_fn)(double, const double *, double *)
-    ctypedef void (*mf_dfdp_fn)(double, const double *, const double *, const double *, double *)
     ctypedef struct mf_sensitivities:
         int n_sens
         mf_dfdp_fn dfdp
@@ -24,7 +22,7 @@ cdef extern from "cvode_solver.h" nogil:
     ctypedef struct mf_problem:
         mf_rhs_fn rhs
         mf_jac_fn jac
-        mf_inputs_fn inputs
+        mf_inputs_default_fn inputs
         int n, nnz, n_inputs
         const int *indptr
         const int *indices
@@ -83,7 +81,7 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     cdef char msg[512]
     pb.rhs = <mf_rhs_fn>PyCapsule_GetPointer(caps["rhs"], b"myoforge.rhs")
     pb.jac = <mf_jac_fn>PyCapsule_GetPointer(caps["jac"], b"myoforge.jac")
-    pb.inputs = <mf_inputs_fn>PyCapsule_GetPointer(caps["inputs_default"], b"myoforge.inputs_default") if builtin_inputs else NULL
+    pb.inputs = <mf_inputs_default_fn>PyCapsule_GetPointer(caps["inputs_default"], b"myoforge.inputs_default") if builtin_inputs else NULL
     pb.n = n
     pb.nnz = module.JAC_NNZ
     pb.n_inputs = n_inputs

@@ -7,16 +7,13 @@
 #ifndef MF_BATCH_SOLVER_H
 #define MF_BATCH_SOLVER_H
 
-typedef void (*mf_rhs_batch_fn)(int n, double t, const double *y, const double *p, const double *u, double *dydt);
-typedef void (*mf_jac_batch_fn)(int n, double t, const double *y, const double *p, const double *u, double *jv);
-typedef void (*mf_lu_factor_fn)(int n, const double *gamma, const double *jv, double *lu);
-typedef void (*mf_lu_solve_fn)(int n, const double *lu, double *x);
+#include "kernel_abi.h" /* the kernels' function types, written by the build from codegen/abi.py */
 
 typedef struct {
     mf_rhs_batch_fn rhs;
     mf_jac_batch_fn jac;
-    mf_lu_factor_fn factor;
-    mf_lu_solve_fn solve;
+    mf_lu_factor_batch_fn factor;
+    mf_lu_solve_batch_fn solve;
     int ns, np, ni, nnz, lunnz;
 } mf_batch_kernel;
 

@@ -31,7 +31,7 @@
 typedef struct {
     mf_rhs_fn rhs;
     mf_jac_fn jac;
-    mf_inputs_fn inputs;
+    mf_inputs_default_fn inputs;
     const double *p;
     double *u;
     double lo, hi;

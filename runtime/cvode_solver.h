@@ -5,10 +5,7 @@
 #define MF_N_STATS 9 /* steps, rhs, jac, lu setups, error-test fails, nonlinear fails, segments,
                         sensitivity rhs evaluations, sensitivity error-test fails */
 
-typedef void (*mf_rhs_fn)(double t, const double *y, const double *p, const double *u, double *dydt);
-typedef void (*mf_jac_fn)(double t, const double *y, const double *p, const double *u, double *jv);
-typedef void (*mf_inputs_fn)(double t, const double *p, double *u);
-typedef void (*mf_dfdp_fn)(double t, const double *y, const double *p, const double *u, double *dv);
+#include "kernel_abi.h" /* the kernels' function types, written by the build from codegen/abi.py */
 
 /* Forward sensitivities (built against CVODES, MF_CVODES defined): s_i = dy/dq_i for a parameter
    (q_i = p[param[i]], ds/dt = J s + df/dp_i) or an initial value (param[i] = -1, ds/dt = J s). */
@@ -28,7 +25,7 @@ typedef struct {
 typedef struct {
     mf_rhs_fn rhs;
     mf_jac_fn jac;
-    mf_inputs_fn inputs;  /* NULL: inputs constant per segment, from u_seg */
+    mf_inputs_default_fn inputs;  /* NULL: inputs constant per segment, from u_seg */
     int n, nnz, n_inputs;
     const int *indptr, *indices;
     const double *p;

@@ -1,20 +1,10 @@
 """The C kernel printer: IR -> one C99 source file and its header.
 
-Kernel ABI (``P`` is the module prefix)::
-
-    void P_rhs(double t, const double *y, const double *p, const double *u, double *dydt);
-    void P_jac(double t, const double *y, const double *p, const double *u, double *jv);
-    void P_outputs(double t, const double *y, const double *p, const double *u, double *out);
-    void P_inputs_default(double t, const double *p, double *u);
-    void P_rhs_batch(int n, double t, const double *y, const double *p, const double *u, double *dydt);
-    void P_jac_batch(int n, double t, const double *y, const double *p, const double *u, double *jv);
-    void P_lu_factor_batch(int n, const double *gamma, const double *jv, double *lu);
-    void P_lu_solve_batch(int n, const double *lu, double *x);
-    void P_dfdp(double t, const double *y, const double *p, const double *u, double *dv);
-    void P_dfdp_batch(int n, double t, const double *y, const double *p, const double *u, double *dv);
-    void P_output_derivatives(double t, const double *y, const double *p, const double *u, double *dv);
-    extern const int P_jac_indptr[], P_jac_indices[];
-    extern const int P_dfdp_indptr[], P_dfdp_indices[], P_dout_indptr[], P_dout_indices[];
+Kernel ABI: the functions ``P_<name>`` of :data:`..abi.KERNELS` (``P`` is
+the module prefix), e.g. ``void P_rhs(double t, const double *y, const
+double *p, const double *u, double *dydt)``, and the sparsity arrays
+``P_jac_indptr``/``P_jac_indices``, ``P_dfdp_indptr``/``P_dfdp_indices`` and
+``P_dout_indptr``/``P_dout_indices``.
 
 ``dfdp`` gives d rate / d parameter of the declared parameters in CSC order
 (``P_dfdp_indptr`` over parameters, ``P_dfdp_indices`` the rows), and
@@ -43,6 +33,7 @@ from sympy.printing.c import C99CodePrinter
 
 from ..errors import CodegenError
 from ..functions import NlaSolveBase
+from .. import abi
 from ..ir import dependency_order
 
 PREAMBLE = r"""
@@ -232,25 +223,9 @@ class KernelSource:
             lines.append(f"{indent}{lhs} = {printer.doprint(e)};")
         return lines
 
-    def signatures(self) -> list[str]:
-        p = self.prefix
-        s = "double t, const double *y, const double *p, const double *u"
-        b = "int n, double t, const double *restrict y, const double *restrict p, const double *restrict u"
-        return [
-            f"void {p}_rhs({s}, double *dydt)",
-            f"void {p}_jac({s}, double *jv)",
-            f"void {p}_outputs({s}, double *out)",
-            f"void {p}_inputs_default(double t, const double *p, double *u)",
-            f"void {p}_rhs_batch({b}, double *restrict dydt)",
-            f"void {p}_jac_batch({b}, double *restrict jv)",
-            f"void {p}_lu_factor_batch(int n, const double *restrict gamma, const double *restrict jv, double *restrict lu)",
-            f"void {p}_lu_solve_batch(int n, const double *restrict lu, double *restrict x)",
-            f"void {p}_time_breakpoints(const double *p, double *out)",
-            f"void {p}_intermediates({s}, double *out)",
-            f"void {p}_dfdp({s}, double *dv)",
-            f"void {p}_dfdp_batch({b}, double *restrict dv)",
-            f"void {p}_output_derivatives({s}, double *dv)",
-        ]
+    def signatures(self) -> dict:
+        """``{kernel name: C signature}`` of every kernel, from the one ABI table (:mod:`..abi`)."""
+        return {k.name: abi.c_signature(self.prefix, k.name) for k in abi.KERNELS}
 
     def header(self, banner: str) -> str:
         ir = self.ir
@@ -270,7 +245,7 @@ class KernelSource:
             f"#define {self.prefix.upper()}_N_PERIODIC_BREAKPOINTS {len(ir.periodic_breakpoints)}",
             "",
         ]
-        lines += [sig + ";" for sig in self.signatures()]
+        lines += [sig + ";" for sig in self.signatures().values()]
         lines += [f"extern const int {self.prefix}_jac_indptr[{ir.n_states + 1}];",
                   f"extern const int {self.prefix}_jac_indices[{max(nnz, 1)}];"]
         for name, ptr, idx in self._sensitivity_patterns():
@@ -309,24 +284,24 @@ class KernelSource:
         jv = [(f"jv[{k}]", e) for k, e in enumerate(jac.values)] if jac is not None else []
         jv_b = [(f"jv[{k}*n + c]", e) for k, e in enumerate(jac.values)] if jac is not None else []
         outs = [(f"out[{k}]", v.symbol) for k, v in enumerate(ir.outputs)]
-        out += self._emit(sig[0], rhs, False)
-        out += self._emit(sig[1], jv, False)
-        out += self._emit(sig[2], outs, False)
-        out += self._emit_defaults(sig[3])
-        out += self._emit(sig[4], rhs_b, True)
-        out += self._emit(sig[5], jv_b, True)
-        out += self._emit_lu(sig[6], sig[7])
-        out += self._emit_breakpoints(sig[8])
+        out += self._emit(sig["rhs"], rhs, False)
+        out += self._emit(sig["jac"], jv, False)
+        out += self._emit(sig["outputs"], outs, False)
+        out += self._emit_defaults(sig["inputs_default"])
+        out += self._emit(sig["rhs_batch"], rhs_b, True)
+        out += self._emit(sig["jac_batch"], jv_b, True)
+        out += self._emit_lu(sig["lu_factor_batch"], sig["lu_solve_batch"])
+        out += self._emit_breakpoints(sig["time_breakpoints"])
         inter = [(f"out[{k}]", sym) for k, (sym, _) in enumerate(ir.assignments)]
         out += ["/* every named intermediate, in dependency order: what a failure report looks through */",
-                "MF_RARELY_CALLED"] + self._emit(sig[9], inter, False)
+                "MF_RARELY_CALLED"] + self._emit(sig["intermediates"], inter, False)
         pv = list(jac.p_values) if jac is not None else []
         ov = list(jac.out_values) if jac is not None else []
         out += ["/* d rate / d parameter (CSC over the declared parameters): forward sensitivities */"]
-        out += self._emit(sig[10], [(f"dv[{k}]", e) for k, e in enumerate(pv)], False)
-        out += self._emit(sig[11], [(f"dv[{k}*n + c]", e) for k, e in enumerate(pv)], True)
+        out += self._emit(sig["dfdp"], [(f"dv[{k}]", e) for k, e in enumerate(pv)], False)
+        out += self._emit(sig["dfdp_batch"], [(f"dv[{k}*n + c]", e) for k, e in enumerate(pv)], True)
         out += ["/* d output / d (states, parameters) (CSR over the outputs) */"]
-        out += self._emit(sig[12], [(f"dv[{k}]", e) for k, e in enumerate(ov)], False)
+        out += self._emit(sig["output_derivatives"], [(f"dv[{k}]", e) for k, e in enumerate(ov)], False)
         return "\n".join(out) + "\n"
 
     def _emit_lu(self, factor_sig, solve_sig):

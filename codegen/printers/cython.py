@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from .. import abi
 from ..passes.breakpoints import evaluate_breakpoints
 from .c import comment_safe
 
@@ -24,19 +25,7 @@ import numpy as _np
 from cpython.pycapsule cimport PyCapsule_New
 
 cdef extern from "{header}" nogil:
-    void {p}_rhs(double t, const double *y, const double *p, const double *u, double *dydt)
-    void {p}_jac(double t, const double *y, const double *p, const double *u, double *jv)
-    void {p}_outputs(double t, const double *y, const double *p, const double *u, double *out)
-    void {p}_inputs_default(double t, const double *p, double *u)
-    void {p}_rhs_batch(int n, double t, const double *y, const double *p, const double *u, double *dydt)
-    void {p}_jac_batch(int n, double t, const double *y, const double *p, const double *u, double *jv)
-    void {p}_lu_factor_batch(int n, const double *gamma, const double *jv, double *lu)
-    void {p}_lu_solve_batch(int n, const double *lu, double *x)
-    void {p}_time_breakpoints(const double *p, double *out)
-    void {p}_intermediates(double t, const double *y, const double *p, const double *u, double *out)
-    void {p}_dfdp(double t, const double *y, const double *p, const double *u, double *dv)
-    void {p}_dfdp_batch(int n, double t, const double *y, const double *p, const double *u, double *dv)
-    void {p}_output_derivatives(double t, const double *y, const double *p, const double *u, double *dv)
+{externs}
     const int {p}_jac_indptr[]
     const int {p}_jac_indices[]
 
@@ -370,17 +359,7 @@ def output_derivatives(double t, const double[::1] y, const double[::1] p=_DEFAU
 def c_functions():
     """The raw C kernels as PyCapsules named ``myoforge.<kernel>``, for C-level integrators."""
     return {{
-        "rhs": PyCapsule_New(<void *>{p}_rhs, b"myoforge.rhs", NULL),
-        "jac": PyCapsule_New(<void *>{p}_jac, b"myoforge.jac", NULL),
-        "outputs": PyCapsule_New(<void *>{p}_outputs, b"myoforge.outputs", NULL),
-        "inputs_default": PyCapsule_New(<void *>{p}_inputs_default, b"myoforge.inputs_default", NULL),
-        "rhs_batch": PyCapsule_New(<void *>{p}_rhs_batch, b"myoforge.rhs_batch", NULL),
-        "jac_batch": PyCapsule_New(<void *>{p}_jac_batch, b"myoforge.jac_batch", NULL),
-        "lu_factor_batch": PyCapsule_New(<void *>{p}_lu_factor_batch, b"myoforge.lu_factor_batch", NULL),
-        "lu_solve_batch": PyCapsule_New(<void *>{p}_lu_solve_batch, b"myoforge.lu_solve_batch", NULL),
-        "dfdp": PyCapsule_New(<void *>{p}_dfdp, b"myoforge.dfdp", NULL),
-        "dfdp_batch": PyCapsule_New(<void *>{p}_dfdp_batch, b"myoforge.dfdp_batch", NULL),
-        "output_derivatives": PyCapsule_New(<void *>{p}_output_derivatives, b"myoforge.output_derivatives", NULL),
+{capsules}
     }}
 '''
 
@@ -442,6 +421,8 @@ def wrapper_source(ir, prefix: str, header: str, banner: str, generator: str) ->
         model_name_comment=comment_safe(ir.name),
         header=header,
         p=prefix,
+        externs=abi.cython_externs(prefix),
+        capsules=abi.cython_capsules(prefix),
         metadata_literal=repr(meta),
         n_states=ir.n_states,
         n_params=len(ir.parameters),
