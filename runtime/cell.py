@@ -490,17 +490,27 @@ def _first_bad_intermediate(kernel, t, y, p, u) -> str:
     return f", from the first non-finite intermediate {names[bad[0]]} = {float(values[bad[0]])!r}"
 
 
+def culprit(kernel, t, y, p, u) -> str:
+    """What went wrong at (t, y), by name: a non-finite state, the first non-finite rate with the first
+    non-finite intermediate behind it, or (none non-finite) the largest rate.  The model is re-evaluated
+    there, as Myokit does; the single cell and the fibre's failure reports both use it."""
+    y = np.ascontiguousarray(y, dtype=float)
+    p = np.ascontiguousarray(p, dtype=float)
+    u = np.ascontiguousarray(u, dtype=float)
+    if not np.all(np.isfinite(y)):
+        return f"the state {kernel.state_names[int(np.argmax(~np.isfinite(y)))]} itself is non-finite"
+    with np.errstate(all="ignore"):
+        rates = kernel.module.rhs(float(t), y, p, u)
+    bad = [kernel.state_names[i] for i in range(kernel.n_states) if not np.isfinite(rates[i])]
+    if bad:
+        return f"d({bad[0]})/dt" + _first_bad_intermediate(kernel, float(t), y, p, u)
+    big = int(np.argmax(np.abs(rates)))
+    return f"none non-finite; largest rate d({kernel.state_names[big]})/dt = {rates[big]:.3g}"
+
+
 def _raise_failure(kernel, message, t_fail, last_seen, p, u):
     y_last = np.array(last_seen[1], dtype=float)
-    rates = kernel.module.rhs(float(last_seen[0]), y_last, p, u)
-    bad = [kernel.state_names[i] for i in range(kernel.n_states) if not np.isfinite(rates[i])]
-    if not np.all(np.isfinite(y_last)):
-        culprit = f"the state {kernel.state_names[int(np.argmax(~np.isfinite(y_last)))]} itself is non-finite"
-    elif bad:
-        culprit = f"d({bad[0]})/dt" + _first_bad_intermediate(kernel, float(last_seen[0]), y_last, p, u)
-    else:
-        big = int(np.argmax(np.abs(rates)))
-        culprit = f"none non-finite; largest rate d({kernel.state_names[big]})/dt = {rates[big]:.3g}"
+    culprit_text = culprit(kernel, float(last_seen[0]), y_last, p, u)
     state = dict(zip(kernel.state_names, y_last))
     inputs = dict(zip(kernel.input_names, u))
-    raise IntegrationError(f"{kernel.name}: {message}", t_fail, state, inputs, culprit)
+    raise IntegrationError(f"{kernel.name}: {message}", t_fail, state, inputs, culprit_text)

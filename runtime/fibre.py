@@ -479,11 +479,24 @@ class Fibre:
         fail = stepper.advance(t, h, Y, P, U, nsub=self.reaction_substeps)
         if fail is not None:
             t_fail, cell = fail
-            t_fail *= self.roles.time_factor  # model time -> ms
-            raise IntegrationError(
-                f"{self.kernel.name}: the {self.reaction} reaction step failed at t = {t_fail:.6g} ms, node {cell} "
-                f"(x = {self.x[cell] if 0 <= cell < self.n else float('nan'):.4g} mm); try a smaller dt or more "
-                f"reaction_substeps")
+            raise self._node_failure(t_fail, cell, Y, P, U, "try a smaller dt or more reaction_substeps")
+
+    def _node_failure(self, t_model, cell, Y, P, U, advice, offset=0):
+        """The IntegrationError of a failed batch step at column ``cell`` of (Y, P, U), naming the node, the
+        state that went wrong and the intermediate behind it (the model re-evaluated at the node's state)."""
+        from .cell import culprit
+
+        t_ms = t_model * self.roles.time_factor
+        node = offset + cell
+        where = f"node {node} (x = {self.x[node]:.4g} mm)" if 0 <= node < self.n else f"node {node}"
+        if not 0 <= cell < Y.shape[1]:
+            return IntegrationError(f"{self.kernel.name}: the {self.reaction} reaction step failed at t = "
+                                    f"{t_ms:.6g} ms, {where}; {advice}")
+        y, p, u = Y[:, cell], P[:, min(cell, P.shape[1] - 1)], U[:, cell]
+        return IntegrationError(
+            f"{self.kernel.name}: the {self.reaction} reaction step failed at t = {t_ms:.6g} ms, {where}; {advice}",
+            t_ms, dict(zip(self.kernel.state_names, y.tolist())), dict(zip(self.kernel.input_names, u.tolist())),
+            culprit(self.kernel, t_model, y, p, u))
 
     def _react_lsoda(self, t, h, Y, P, U):
         from scipy.integrate import odeint
@@ -604,9 +617,8 @@ class Fibre:
                 Ub = np.ascontiguousarray(U[:, a:b])
                 fail = steppers[i].advance(pend_t0[i] / ft, h_b / ft, Yb, P_blocks[i], Ub, nsub=self.reaction_substeps)
                 if fail is not None:
-                    raise IntegrationError(
-                        f"{self.kernel.name}: the {self.reaction} reaction step failed at t = {fail[0] * ft:.6g} ms, "
-                        f"node {a + fail[1]}; try a smaller dt or dt_max")
+                    raise self._node_failure(fail[0], fail[1], Yb, P_blocks[i], Ub, "try a smaller dt or dt_max",
+                                             offset=a)
                 Y[:, a:b] = Yb
                 pend_t0[i] = t_to
                 lazy[0] += 1

@@ -277,3 +277,17 @@ def test_a_stimulus_written_with_the_other_sign_is_flipped(tmp_path, fresh_cache
     runs = [Fibre(k, FibreParameters(length=4.0, dx=0.05)).run(4.0, dt_record=0.1) for k in (a, b)]
     assert runs[0].V.max() > 30.0
     assert np.allclose(runs[0].V, runs[1].V, rtol=0, atol=1e-9)
+
+
+def test_a_failed_fibre_reaction_step_names_the_node_and_the_state(fresh_cache):
+    """The batch solver's failure is reported with the node's state by name and the model re-evaluated there
+    (issue 15: the C solvers name the state that failed)."""
+    from myoforge.runtime.errors import IntegrationError
+
+    k = Kernel(compiled(HH, roles=HH_ROLES, parameters="all"))
+    with pytest.raises(IntegrationError) as info:
+        Fibre(k, FibreParameters(length=2.0, dx=0.1), cell_parameters={"membrane/g_Na": 1e9}).run(2.0)
+    err = info.value
+    assert "node 0 (x = 0 mm)" in str(err) and err.t == 0.0
+    assert set(err.state) == set(k.state_names) and err.state["membrane/V"] == pytest.approx(-65.0)
+    assert err.culprit.startswith("none non-finite; largest rate d(membrane/V)/dt")
