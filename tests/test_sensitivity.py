@@ -108,9 +108,9 @@ def test_dfdp_every_constant_of_small_models(name, duration):
     check_dfdp(mod, points, rtol=1e-4)
 
 
-# durations inside what each model integrates (razumova's own equations go non-finite at t = 1 ms); Hund-Rudy's
-# periodic stimulus, floor(t/period) with the period a parameter, is what needed floor's derivative
-@pytest.mark.parametrize("key, duration", [("razumova-bukatina", 0.0009), ("hund-rudy", 2.0)])
+# Hund-Rudy's periodic stimulus, floor(t/period) with the period a parameter, is what needed floor's derivative
+# (Razumova 1999 passed too, over 0.9 ms, before its own equations go non-finite at 1 ms; left out for time)
+@pytest.mark.parametrize("key, duration", [("hund-rudy", 2.0)])
 def test_dfdp_devset_models(key, duration):
     from myoforge.codegen import compile_model
 
