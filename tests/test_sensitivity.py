@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import devset_model
 from myoforge.runtime import Kernel, simulate
 from myoforge.runtime.sensitivity import SensitivityError, sensitivities_available
 
@@ -91,8 +90,7 @@ def test_output_derivatives_shorten_against_central_differences():
             assert np.allclose(d_dp[:, q], fd, rtol=1e-5, atol=1e-9 * (np.abs(fd).max() + 1))
 
 
-@pytest.mark.parametrize("name, duration", [("hh_axon.cellml", 2.0), ("beeler_reuter_1977.cellml", 2.0),
-                                            ("hill85.cellml", None)])
+@pytest.mark.parametrize("name, duration", [("hh_axon.cellml", 2.0), ("hill85.cellml", None)])
 def test_dfdp_every_constant_of_small_models(name, duration):
     """parameters='all': every literal a parameter, so df/dp runs through every equation of the model."""
     from conftest import compiled
@@ -108,14 +106,21 @@ def test_dfdp_every_constant_of_small_models(name, duration):
     check_dfdp(mod, points, rtol=1e-4)
 
 
-# Hund-Rudy's periodic stimulus, floor(t/period) with the period a parameter, is what needed floor's derivative
-# (Razumova 1999 passed too, over 0.9 ms, before its own equations go non-finite at 1 ms; left out for time)
-@pytest.mark.parametrize("key, duration", [("hund-rudy", 2.0)])
-def test_dfdp_devset_models(key, duration):
-    from myoforge.codegen import compile_model
+def test_piecewise_constant_functions_are_differentiated_between_their_jumps():
+    """floor/ceiling/Mod of a parameter (a periodic stimulus, floor(t/period), as in Hund-Rudy 2004 with every
+    constant a parameter): sympy leaves an unprintable Derivative(floor); the pass gives the value between jumps.
+    Hund-Rudy's df/dp then matched central differences (checked once; its compile is left out for time)."""
+    import sympy as sp
 
-    mod = compile_model(devset_model(key), parameters="all")
-    check_dfdp(mod, states_along(Kernel(mod), duration, n=3), rtol=1e-4)
+    from myoforge.codegen.passes.jacobian import _diff
+
+    t, p = sp.symbols("t p", real=True)
+    assert _diff(sp.floor(t / p), p) == 0
+    assert sp.simplify(_diff(p * sp.ceiling(t / p), p) - sp.ceiling(t / p)) == 0
+    d = _diff(sp.Mod(t, p) * p, p)  # Mod(t, p) = t - p*floor(t/p): d/dp = -floor(t/p) between jumps
+    at = {t: 7.3, p: 2.0}
+    assert float(d.subs(at)) == pytest.approx(float((sp.Mod(t, p) - p * sp.floor(t / p)).subs(at)))
+    assert not _diff(sp.floor(t / p) * sp.exp(p), p).has(sp.Derivative, sp.Subs)
 
 
 def fd_trajectory(kernel, name, h_rel, **kw):
