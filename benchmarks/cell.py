@@ -72,7 +72,9 @@ def run_libcellml_python():
     return cpu, error(np.array(rows))
 
 
-def run_myokit(rtol=RTOL):
+def myokit_shorten():
+    """(myokit, model, protocol): the Shorten fast CellML file in Myokit, its stimulus bound to a Protocol of the
+    9 built-in pulses (so CVODES stops at the edges), or None where Myokit is not installed."""
     try:
         import myokit
         import myokit.formats.cellml as cellml
@@ -85,6 +87,14 @@ def run_myokit(rtol=RTOL):
     proto = myokit.Protocol()
     for k in range(9):
         proto.schedule(150.0, 50.0 * k, 0.5)
+    return myokit, model, proto
+
+
+def run_myokit(rtol=RTOL):
+    found = myokit_shorten()
+    if found is None:
+        return None
+    myokit, model, proto = found
     sim = myokit.Simulation(model, proto)
     sim.set_tolerance(ATOL, rtol)
     names = [s.qname() for s in model.states()]

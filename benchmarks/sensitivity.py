@@ -76,21 +76,12 @@ def finite_differences(kernel, t_eval, rtol, atol):
 
 
 def myokit_setup(t_eval, rtol, atol):
-    try:
-        import myokit
-        import myokit.formats.cellml as cellml
-    except ImportError:
-        return None
-    from pathlib import Path
+    from cell import myokit_shorten  # benchmarks/cell.py: the same file and protocol
 
-    path = Path(__file__).resolve().parent.parent / "cellml_models" / "shorten_fast.cellml"
-    model = cellml.CellMLImporter().model(str(path))
-    stim = model.get("wal_environment.I_HH")
-    stim.set_rhs(0)
-    stim.set_binding("pace")
-    proto = myokit.Protocol()
-    for k in range(9):
-        proto.schedule(150.0, 50.0 * k, 0.5)
+    found = myokit_shorten()
+    if found is None:
+        return None
+    myokit, model, proto = found
     deps = [v.replace("/", ".") for v in WATCH]
     indeps = [p.replace("/", ".") for p in PARAMS]
     sim = myokit.Simulation(model, proto, sensitivities=(deps, indeps))
