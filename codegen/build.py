@@ -32,6 +32,7 @@ import importlib.util
 import json
 import os
 import shutil
+import re
 import subprocess
 import sys
 import sysconfig
@@ -42,7 +43,7 @@ from pathlib import Path
 
 from .errors import CompileError
 
-GENERATOR_VERSION = "0.3.0"  # 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
+GENERATOR_VERSION = "0.3.1"  # 0.3.1: long kernels in parts, long LU plans as tables; 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
 DEFAULT_KERNEL_CFLAGS = (
     "-O3", "-march=native", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd",
     "-DMYOFORGE_SIMD_MATH",
@@ -189,32 +190,61 @@ def _run(cmd, cwd, timeout: float = 600):
     return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
 
 
+def translation_units(kernel_c: Path) -> int:
+    """How many translation units the generated kernel source is cut into (its second line says)."""
+    with open(kernel_c, encoding="utf-8") as f:
+        head = f.readline() + f.readline()
+    m = re.search(r"myoforge translation units: (\d+)", head)
+    return int(m.group(1)) if m else 1
+
+
 def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx: str) -> Path:
-    """Cythonize and compile sources in ``build``; return the extension's path."""
+    """Cythonize and compile sources in ``build``; return the extension's path.
+
+    The kernel source is compiled as the translation units the printer cut it
+    into (``-DMF_TU=k``, balanced by estimated compile time), all at once and
+    while Cython writes the wrapper: the C compiler is most of a cold build."""
     py_include = sysconfig.get_paths()["include"]
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     cc = compiler()
-    cython_cmd = [sys.executable, "-m", "cython", "-3", "--fast-fail", wrapper_pyx, "-o", f"{module_name}_wrap.c"]
-    proc = _run(cython_cmd, build)
-    if proc.returncode != 0:
-        raise CompileError("Cython failed on the generated wrapper", cython_cmd, proc.stdout + proc.stderr)
+    n_units = translation_units(Path(build) / kernel_c)
     objs = []
     jobs = []
+
+    def start(cmd):
+        jobs.append((cmd, _spawn(cmd, build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
+
+    def finish(job):
+        cmd, p = job
+        try:
+            out, _ = p.communicate(timeout=COMPILE_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            raise CompileError(f"the C compiler took more than {COMPILE_TIMEOUT:g} s on generated code and was "
+                               "stopped (MYOFORGE_COMPILE_TIMEOUT)", cmd) from None
+        if p.returncode != 0:
+            raise CompileError("the C compiler failed on generated code", cmd, out)
+
     try:
-        for src, flags in ((kernel_c, kernel_cflags()), (f"{module_name}_wrap.c", DEFAULT_WRAPPER_CFLAGS)):
-            obj = Path(src).with_suffix(".o").name
-            cmd = [cc, "-c", "-fPIC", *flags, f"-I{py_include}", "-I.", src, "-o", obj]
-            jobs.append((cmd, _spawn(cmd, build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
+        cython_cmd = [sys.executable, "-m", "cython", "-3", "--fast-fail", wrapper_pyx, "-o", f"{module_name}_wrap.c"]
+        cython = _spawn(cython_cmd, build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        jobs.append((cython_cmd, cython))  # first: Cython and the wrapper's compile are the longest chain
+        for k in range(n_units):
+            obj = Path(kernel_c).with_suffix(f".{k}.o" if n_units > 1 else ".o").name
+            start([cc, "-c", "-fPIC", *kernel_cflags(), *([f"-DMF_TU={k}"] if n_units > 1 else []),
+                   f"-I{py_include}", "-I.", kernel_c, "-o", obj])
             objs.append(obj)
-        for cmd, p in jobs:
-            try:
-                out, _ = p.communicate(timeout=COMPILE_TIMEOUT)
-            except subprocess.TimeoutExpired:
-                raise CompileError(f"the C compiler took more than {COMPILE_TIMEOUT:g} s on generated code and was "
-                                   "stopped (MYOFORGE_COMPILE_TIMEOUT)", cmd) from None
-            if p.returncode != 0:
-                raise CompileError("the C compiler failed on generated code", cmd, out)
-    finally:  # an error, Ctrl-C or SIGTERM: the other compile is ended too, never left running
+        try:
+            out, _ = cython.communicate(timeout=COMPILE_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            raise CompileError(f"Cython took more than {COMPILE_TIMEOUT:g} s on the generated wrapper", cython_cmd) from None
+        if cython.returncode != 0:
+            raise CompileError("Cython failed on the generated wrapper", cython_cmd, out)
+        start([cc, "-c", "-fPIC", *DEFAULT_WRAPPER_CFLAGS, f"-I{py_include}", "-I.", f"{module_name}_wrap.c",
+               "-o", f"{module_name}_wrap.o"])
+        objs.append(f"{module_name}_wrap.o")
+        for job in jobs[1:]:
+            finish(job)
+    finally:  # an error, Ctrl-C or SIGTERM: the other compiles are ended too, never left running
         for _, p in jobs:
             _end(p)
     target = f"{module_name}{suffix}"

@@ -49,8 +49,24 @@ PREAMBLE = r"""
 #include <math.h>
 #endif
 
+#include <stdlib.h>
+
 #ifndef MF_HELPERS
 #define MF_HELPERS
+/* The scratch of a split batch kernel's parts (printers/c.py, _emit_parts): at least size doubles, one
+   buffer per thread, grown as needed and kept for the next call; NULL if out of memory. */
+static inline double *mf_scratch(size_t size)
+{
+    static _Thread_local double *buf = NULL;
+    static _Thread_local size_t cap = 0;
+    if (size > cap) {
+        double *b = (double *)realloc(buf, size * sizeof(double));
+        if (!b) return NULL;
+        buf = b;
+        cap = size;
+    }
+    return buf;
+}
 /* The debug evaluation (<prefix>_intermediates) runs only after a failure: compile it cheaply. */
 #if defined(__GNUC__) && !defined(__clang__)
 #define MF_RARELY_CALLED __attribute__((cold, optimize("O1")))
@@ -176,13 +192,62 @@ def _is_logical(expr) -> bool:
     )
 
 
+# gcc's time on a straight-line function grows faster than its length (register allocation, the
+# combiner, post-reload CSE; worst inside the vectorised cell loops: 1500 statements of a batch loop took
+# 17 s, 350 took 0.6 s), and one model's kernel crashed cc1.  Longer kernels are emitted in parts.
+SPLIT_SCALAR = 2000  # statements of a scalar kernel above which it is split
+PART_SCALAR = 500
+SPLIT_BATCH = 600  # statements of a vectorised cell loop above which it is split
+PART_BATCH = 300
+SPLIT_LU = 2000  # lines of the straight-line LU factorisation or solve above which tables are used
+_INV, _SCALE, _UPDATE = 0, 1, 2  # LU plan operations
+
+
+_BATCH_INDEX = re.compile(r"\b([ypu])\[(\d+)\]")  # a state, parameter or input in scalar C text
+UNITS_MARKER = "myoforge translation units:"  # the first comment line after the banner says how many
+MAX_UNITS = 4
+UNIT_COST = 2500.0  # estimated ms of gcc time per translation unit before another one is opened
+
+
+def _compile_cost(lines, simd: bool) -> float:
+    """gcc's time on a block, roughly, in ms: per line about 3 ms in a vectorised cell loop, 0.4 ms
+    in scalar code (measured on Shorten's kernels, -O3, this project's 2-core machine)."""
+    return len(lines) * (3.0 if simd else 0.4)
+
+
+def translation_units(costs) -> tuple[list, int]:
+    """(unit of each block, number of units): blocks balanced over units by estimated compile time,
+    largest first, so that the C compiler runs on the units in parallel (codegen/build.py)."""
+    n_units = max(1, min(MAX_UNITS, math.ceil(sum(costs) / UNIT_COST)))
+    load = [0.0] * n_units
+    unit_of = [0] * len(costs)
+    for k in sorted(range(len(costs)), key=lambda k: -costs[k]):
+        u = min(range(n_units), key=load.__getitem__)
+        unit_of[k] = u
+        load[u] += costs[k]
+    return unit_of, n_units
+
+
+def _kernel_name(signature: str, prefix: str) -> str:
+    return signature.split("(", 1)[0].split()[-1][len(prefix) + 1:]
+
+
+def _arg_name(decl: str) -> str:
+    """``p`` of the C parameter declaration ``const double *restrict p``."""
+    return re.findall(r"[A-Za-z_][A-Za-z0-9_]*", decl)[-1]
+
+
 class KernelSource:
     """Prints all kernels of one IR.  ``prefix`` names the C functions."""
 
     def __init__(self, ir, prefix: str):
         self.ir = ir
         self.prefix = prefix
-        taken = {"t", "y", "p", "u", "n", "c", "dydt", "jv", "out"}
+        taken = {"t", "y", "p", "u", "n", "c", "dydt", "jv", "out", "dv", "mf_w"}
+        self._texts = {}
+        self._printer = None
+        self._defs_by_symbol = None
+        self._uses_scratch = False
         self.locals = {}
         for s, _ in ir.assignments:
             self.locals[s] = c_identifier(s.name, taken)
@@ -211,17 +276,53 @@ class KernelSource:
             defs += list(self.ir.jacobian.derivatives)
         return defs
 
+    def _text(self, e, batch: bool) -> str:
+        """The C text of ``e``, printed once: the batch form differs from the scalar one only in how
+        states, parameters and inputs are indexed (``y[3]`` -> ``y[3*n + c]``, see :meth:`_map`)."""
+        text = self._texts.get(e)
+        if text is None:
+            if self._printer is None:
+                self._printer = CKernelPrinter(self._map(False), nla_prefix=self.prefix)
+            text = self._texts[e] = self._printer.doprint(e)
+        return _BATCH_INDEX.sub(r"\1[\2*n + c]", text) if batch else text
+
+    def _statements(self, results, batch: bool, grouped: bool = False):
+        """``[(defined symbol or None, C statement, used intermediates)]`` computing ``results``.
+
+        All intermediates first, in dependency order; or, ``grouped``, each
+        result right after the intermediates it is the first to need (the
+        order of a split kernel: fewer values live across its parts)."""
+        defs = dependency_order(self._definitions(), [e for _, e in results])
+        local = self.locals
+
+        def define(s, e):
+            ctype = "const int" if _is_logical(e) else "const double"
+            return (s, f"{ctype} {local[s]} = {self._text(e, batch)};", sorted((d for d in e.free_symbols if d in local), key=local.get))
+
+        def result(lhs, e):
+            return (None, f"{lhs} = {self._text(e, batch)};", sorted((d for d in e.free_symbols if d in local), key=local.get))
+
+        if not grouped:
+            return [define(s, e) for s, e in defs] + [result(lhs, e) for lhs, e in results]
+        order = {s: i for i, (s, _) in enumerate(defs)}
+        expr = dict(defs)
+        done, stmts = set(), []
+        for lhs, e in results:
+            need, stack = [], [d for d in e.free_symbols if d in order and d not in done]
+            while stack:
+                d = stack.pop()
+                if d in done:
+                    continue
+                done.add(d)
+                need.append(d)
+                stack.extend(x for x in expr[d].free_symbols if x in order and x not in done)
+            stmts += [define(d, expr[d]) for d in sorted(need, key=order.get)]
+            stmts.append(result(lhs, e))
+        return stmts
+
     def _body(self, results, batch: bool, indent: str):
         """Lines computing ``results`` = [(lhs C text template, expr)]."""
-        printer = CKernelPrinter(self._map(batch), nla_prefix=self.prefix)
-        defs = dependency_order(self._definitions(), [e for _, e in results])
-        lines = []
-        for s, e in defs:
-            ctype = "const int" if _is_logical(e) else "const double"
-            lines.append(f"{indent}{ctype} {self.locals[s]} = {printer.doprint(e)};")
-        for lhs, e in results:
-            lines.append(f"{indent}{lhs} = {printer.doprint(e)};")
-        return lines
+        return [indent + line for _, line, _ in self._statements(results, batch)]
 
     def signatures(self) -> dict:
         """``{kernel name: C signature}`` of every kernel, from the one ABI table (:mod:`..abi`)."""
@@ -271,11 +372,13 @@ class KernelSource:
         nnz = jac.nnz if jac is not None else 0
         indptr = jac.indptr(ir.n_states) if jac is not None else [0] * (ir.n_states + 1)
         indices = list(jac.cols) if jac is not None and nnz else [0]
+        out.append("#if !defined(MF_TU) || MF_TU <= 0  /* the sparsity patterns: in unit 0 of several */")
         out.append(f"const int {self.prefix}_jac_indptr[{ir.n_states + 1}] = {{{', '.join(map(str, indptr))}}};")
         out.append(f"const int {self.prefix}_jac_indices[{max(nnz, 1)}] = {{{', '.join(map(str, indices))}}};")
         for name, ptr, idx in self._sensitivity_patterns():
             out.append(f"const int {self.prefix}_{name}_indptr[{len(ptr)}] = {{{', '.join(map(str, ptr))}}};")
             out.append(f"const int {self.prefix}_{name}_indices[{len(idx)}] = {{{', '.join(map(str, idx))}}};")
+        out.append("#endif")
         out.append("")
         out += self._emit_nla()
 
@@ -284,28 +387,46 @@ class KernelSource:
         jv = [(f"jv[{k}]", e) for k, e in enumerate(jac.values)] if jac is not None else []
         jv_b = [(f"jv[{k}*n + c]", e) for k, e in enumerate(jac.values)] if jac is not None else []
         outs = [(f"out[{k}]", v.symbol) for k, v in enumerate(ir.outputs)]
-        out += self._emit(sig["rhs"], rhs, False)
-        out += self._emit(sig["jac"], jv, False)
-        out += self._emit(sig["outputs"], outs, False)
-        out += self._emit_defaults(sig["inputs_default"])
-        out += self._emit(sig["rhs_batch"], rhs_b, True)
-        out += self._emit(sig["jac_batch"], jv_b, True)
-        out += self._emit_lu(sig["lu_factor_batch"], sig["lu_solve_batch"])
-        out += self._emit_breakpoints(sig["time_breakpoints"])
         inter = [(f"out[{k}]", sym) for k, (sym, _) in enumerate(ir.assignments)]
-        out += ["/* every named intermediate, in dependency order: what a failure report looks through */",
-                "MF_RARELY_CALLED"] + self._emit(sig["intermediates"], inter, False)
         pv = list(jac.p_values) if jac is not None else []
         ov = list(jac.out_values) if jac is not None else []
-        out += ["/* d rate / d parameter (CSC over the declared parameters): forward sensitivities */"]
-        out += self._emit(sig["dfdp"], [(f"dv[{k}]", e) for k, e in enumerate(pv)], False)
-        out += self._emit(sig["dfdp_batch"], [(f"dv[{k}*n + c]", e) for k, e in enumerate(pv)], True)
-        out += ["/* d output / d (states, parameters) (CSR over the outputs) */"]
-        out += self._emit(sig["output_derivatives"], [(f"dv[{k}]", e) for k, e in enumerate(ov)], False)
+        lu = self._emit_lu(sig["lu_factor_batch"], sig["lu_solve_batch"])
+        if sig["lu_solve_batch"] in lu and not lu[0].startswith("/* LU plan as tables"):
+            k = lu.index(sig["lu_solve_batch"])
+            lu_blocks = [(lu[:k], True), (lu[k:], True)]
+        else:
+            lu_blocks = [(lu, True)]
+        blocks = [  # (lines, vectorised cell loop?)
+            (self._emit(sig["rhs"], rhs, False), False),
+            (self._emit(sig["jac"], jv, False), False),
+            (self._emit(sig["outputs"], outs, False), False),
+            (self._emit_defaults(sig["inputs_default"]), False),
+            (self._emit(sig["rhs_batch"], rhs_b, True), True),
+            (self._emit(sig["jac_batch"], jv_b, True), True),
+            *lu_blocks,
+            (self._emit_breakpoints(sig["time_breakpoints"]), False),
+            (["/* every named intermediate, in dependency order: what a failure report looks through */"]
+             + self._emit(sig["intermediates"], inter, False, attribute="MF_RARELY_CALLED"), False),
+            (["/* d rate / d parameter (CSC over the declared parameters): forward sensitivities */"]
+             + self._emit(sig["dfdp"], [(f"dv[{k}]", e) for k, e in enumerate(pv)], False), False),
+            (self._emit(sig["dfdp_batch"], [(f"dv[{k}*n + c]", e) for k, e in enumerate(pv)], True), True),
+            (["/* d output / d (states, parameters) (CSR over the outputs) */"]
+             + self._emit(sig["output_derivatives"], [(f"dv[{k}]", e) for k, e in enumerate(ov)], False), False),
+        ]
+        unit_of, n_units = translation_units([_compile_cost(lines, simd) for lines, simd in blocks])
+        if n_units == 1:
+            return "\n".join(out + [line for lines, _ in blocks for line in lines]) + "\n"
+        out.insert(1, f"/* {UNITS_MARKER} {n_units} */")
+        out += ["#ifndef MF_TU", "#define MF_TU -1  /* -DMF_TU=k compiles unit k only; undefined: all of them */",
+                "#endif", ""]
+        for (lines, _), unit in zip(blocks, unit_of):
+            out += [f"#if MF_TU < 0 || MF_TU == {unit}"] + lines + ["#endif", ""]
         return "\n".join(out) + "\n"
 
     def _emit_lu(self, factor_sig, solve_sig):
-        """Straight-line factorisation and solve of I - gamma*J by the static plan."""
+        """Factorisation and solve of I - gamma*J by the static plan: straight-line code in one cell
+        loop, or, for a plan too long for the C compiler, the same operations as a table run one
+        operation at a time over all cells (:meth:`_lu_tables`)."""
         lu = self.ir.lu
         if lu is None or self.ir.n_states == 0:
             return [factor_sig, "{", "    (void)n; (void)gamma; (void)jv; (void)lu;", "}", "",
@@ -313,6 +434,23 @@ class KernelSource:
         index = lu.slot_map()
         from_jac = {s: k for k, s in enumerate(lu.jac_slot)}
         diag = set(lu.diag_slot)
+        ops = []  # factorisation: (INV, d, d, d) d = 1/d; (SCALE, l, d, d) l *= d; (UPDATE, t, l, u) t -= l*u
+        for piv, below, right in lu.steps():
+            d = index[(piv, piv)]
+            ops.append((_INV, d, d, d))
+            for r in below:
+                lrk = index[(r, piv)]
+                ops.append((_SCALE, lrk, d, d))
+                ops += [(_UPDATE, index[(r, cc)], lrk, index[(piv, cc)]) for cc in right]
+        steps = lu.steps()
+        solve = []  # (UPDATE, i, slot, j) x_i -= lu[slot]*x_j; (SCALE, i, slot, i) x_i *= lu[slot]
+        for piv, below, _ in steps:  # forward: L z = x (unit diagonal)
+            solve += [(_UPDATE, r, index[(r, piv)], piv) for r in below]
+        for piv, _, right in reversed(steps):  # backward: U x = z
+            solve += [(_UPDATE, piv, index[(piv, cc)], cc) for cc in right]
+            solve.append((_SCALE, piv, index[(piv, piv)], piv))
+        if 2 * lu.nnz + len(ops) > SPLIT_LU or 2 * self.ir.n_states + len(solve) > SPLIT_LU:
+            return self._lu_tables(factor_sig, solve_sig, lu.nnz, from_jac, diag, ops, solve)
         a = [f"a{s}" for s in range(lu.nnz)]
         lines = [factor_sig, "{", "    #pragma omp simd", "    for (int c = 0; c < n; ++c) {",
                  "        const double g = gamma[c];"]
@@ -322,45 +460,157 @@ class KernelSource:
             if s in diag:
                 term = "1.0" + (f" {term[0]} {term[1:]}" if term else "")
             lines.append(f"        double {a[s]} = {term or '0.0'};")
-        for piv, below, right in lu.steps():
-            d = index[(piv, piv)]
-            lines.append(f"        {a[d]} = 1.0/{a[d]};")
-            for r in below:
-                lrk = index[(r, piv)]
-                lines.append(f"        {a[lrk]} *= {a[d]};")
-                for cc in right:
-                    lines.append(f"        {a[index[(r, cc)]]} -= {a[lrk]}*{a[index[(piv, cc)]]};")
-        for s in range(lu.nnz):
-            lines.append(f"        lu[{s}*n + c] = {a[s]};")
+        for kind, t, l, u in ops:
+            lines.append(f"        {a[t]} = 1.0/{a[t]};" if kind == _INV else
+                         f"        {a[t]} *= {a[u]};" if kind == _SCALE else f"        {a[t]} -= {a[l]}*{a[u]};")
+        lines += [f"        lu[{s}*n + c] = {a[s]};" for s in range(lu.nnz)]
         lines += ["    }", "}", ""]
-
-        steps = lu.steps()
+        x = [f"x{i}" for i in range(self.ir.n_states)]
         lines += [solve_sig, "{", "    #pragma omp simd", "    for (int c = 0; c < n; ++c) {"]
-        for i in range(self.ir.n_states):
-            lines.append(f"        double x{i} = x[{i}*n + c];")
-        for piv, below, _ in steps:  # forward: L z = x (unit diagonal)
-            for r in below:
-                lines.append(f"        x{r} -= lu[{index[(r, piv)]}*n + c]*x{piv};")
-        for piv, _, right in reversed(steps):  # backward: U x = z
-            acc = "".join(f" - lu[{index[(piv, cc)]}*n + c]*x{cc}" for cc in right)
-            lines.append(f"        x{piv} = (x{piv}{acc})*lu[{index[(piv, piv)]}*n + c];")
-        for i in range(self.ir.n_states):
-            lines.append(f"        x[{i}*n + c] = x{i};")
+        lines += [f"        double x{i} = x[{i}*n + c];" for i in range(self.ir.n_states)]
+        for kind, i, slot, j in solve:  # x_i = (x_i - a*x_j - ...)*d, one operation a statement
+            lines.append(f"        {x[i]} *= lu[{slot}*n + c];" if kind == _SCALE else
+                         f"        {x[i]} -= lu[{slot}*n + c]*{x[j]};")
+        lines += [f"        x[{i}*n + c] = x{i};" for i in range(self.ir.n_states)]
         lines += ["    }", "}", ""]
         return lines
 
-    def _emit(self, signature, results, batch):
-        lines = [signature, "{"]
-        lines += ["    (void)t; (void)y; (void)p; (void)u;"]
+    def _lu_tables(self, factor_sig, solve_sig, nnz, from_jac, diag, ops, solve):
+        """The LU plan as tables of operations, each run as a vectorised loop over the cells.
+
+        Used where the straight-line form is too long for the C compiler (a 2000-line cell loop took
+        it minutes); the operations and their order are those of the straight-line form, so the
+        results are the same to the last bit, at the price of reading and writing ``lu`` (or ``x``)
+        once per operation instead of keeping the values in registers."""
+        pre = self.prefix
+
+        def table(name, values):
+            return f"static const int {pre}_{name}[{max(len(values), 1)}] = {{{', '.join(map(str, values or [0]))}}};"
+
+        jac_of = [from_jac.get(s, -1) for s in range(nnz)]
+        lines = [f"/* LU plan as tables ({len(ops)} factorisation and {len(solve)} solve operations): "
+                 "too long to be straight-line code */",
+                 table("lu_jac_of", jac_of), table("lu_is_diag", [int(s in diag) for s in range(nnz)]),
+                 table("lu_op", [k for k, *_ in ops]), table("lu_op_t", [t for _, t, _, _ in ops]),
+                 table("lu_op_l", [lv for _, _, lv, _ in ops]), table("lu_op_u", [u for *_, u in ops]),
+                 table("lu_solve_op", [k for k, *_ in solve]), table("lu_solve_i", [i for _, i, _, _ in solve]),
+                 table("lu_solve_slot", [sl for _, _, sl, _ in solve]), table("lu_solve_j", [j for *_, j in solve]),
+                 "", factor_sig, "{",
+                 f"    for (int s = 0; s < {nnz}; ++s) {{",
+                 f"        double *restrict a = lu + (long)s*n;",
+                 f"        const int k = {pre}_lu_jac_of[s];",
+                 f"        if (k >= 0 && {pre}_lu_is_diag[s]) {{",
+                 "            const double *restrict j = jv + (long)k*n;",
+                 "            #pragma omp simd",
+                 "            for (int c = 0; c < n; ++c) a[c] = 1.0 - gamma[c]*j[c];",
+                 "        } else if (k >= 0) {",
+                 "            const double *restrict j = jv + (long)k*n;",
+                 "            #pragma omp simd",
+                 "            for (int c = 0; c < n; ++c) a[c] = -gamma[c]*j[c];",
+                 "        } else {",
+                 f"            const double v = {pre}_lu_is_diag[s] ? 1.0 : 0.0;",
+                 "            for (int c = 0; c < n; ++c) a[c] = v;",
+                 "        }", "    }",
+                 f"    for (int o = 0; o < {len(ops)}; ++o) {{",
+                 f"        double *t = lu + (long){pre}_lu_op_t[o]*n;",
+                 f"        const double *l = lu + (long){pre}_lu_op_l[o]*n, *u = lu + (long){pre}_lu_op_u[o]*n;",
+                 f"        switch ({pre}_lu_op[o]) {{",
+                 f"        case {_INV}: for (int c = 0; c < n; ++c) t[c] = 1.0/t[c]; break;",
+                 f"        case {_SCALE}: for (int c = 0; c < n; ++c) t[c] *= u[c]; break;",
+                 f"        default: for (int c = 0; c < n; ++c) t[c] -= l[c]*u[c]; break;",
+                 "        }", "    }", "}", "",
+                 solve_sig, "{",
+                 f"    for (int o = 0; o < {len(solve)}; ++o) {{",
+                 f"        double *xi = x + (long){pre}_lu_solve_i[o]*n;",
+                 f"        const double *a = lu + (long){pre}_lu_solve_slot[o]*n, *xj = x + (long){pre}_lu_solve_j[o]*n;",
+                 f"        if ({pre}_lu_solve_op[o] == {_SCALE}) {{",
+                 "            for (int c = 0; c < n; ++c) xi[c] *= a[c];",
+                 "        } else {",
+                 "            for (int c = 0; c < n; ++c) xi[c] -= a[c]*xj[c];",
+                 "        }", "    }", "}", ""]
+        return lines
+
+    def _emit(self, signature, results, batch, attribute=None):
+        """A kernel computing ``results``: one function, or parts when it is too long for the C compiler."""
+        name = _kernel_name(signature, self.prefix)
+        stmts = self._statements(results, batch)
+        if len(stmts) > (SPLIT_BATCH if batch else SPLIT_SCALAR):
+            grouped = self._statements(results, batch, grouped=True)
+            return self._emit_parts(name, signature, grouped, batch, attribute, len(results))
+        lines = ([attribute] if attribute else []) + [signature, "{", "    (void)t; (void)y; (void)p; (void)u;"]
         if batch:
             lines.append("    #pragma omp simd")
             lines.append("    for (int c = 0; c < n; ++c) {")
-            lines += self._body(results, True, "        ")
+            lines += ["        " + line for _, line, _ in stmts]
             lines.append("    }")
         else:
-            lines += self._body(results, False, "    ")
+            lines += ["    " + line for _, line, _ in stmts]
         lines += ["}", ""]
         return lines
+
+    def _emit_parts(self, name, signature, stmts, batch, attribute, n_results):
+        """A long kernel as parts, each a function of its own, called in turn: the same statements in
+        the same order.  An intermediate that a later part uses travels through the scratch array
+        ``mf_w``: on the stack for a scalar kernel; for a batch kernel a row of ``n`` cells per
+        intermediate in a per-thread buffer (:c:func:`mf_scratch`), each part a loop over the cells."""
+        size = PART_BATCH if batch else PART_SCALAR
+        parts = [stmts[i:i + size] for i in range(0, len(stmts), size)]
+        where = {s: k for k, part in enumerate(parts) for s, _, _ in part if s is not None}
+        slot = {}  # intermediate -> its row of mf_w, for those a later part uses
+        for k, part in enumerate(parts):
+            for _, _, used in part:
+                for d in used:
+                    if where[d] != k and d not in slot:
+                        slot[d] = len(slot)
+        # a batch kernel's scratch holds a row of n cells per intermediate, like the kernel's own arrays:
+        # with any other stride (a tile's constant 64, or an argument) gcc's dependence analysis of these
+        # accesses took 25 s on Shorten's Jacobian, 1.8 s with n
+        at = (lambda k: f"mf_w[{k}*n + c]") if batch else (lambda k: f"mf_w[{k}]")
+        args = abi.BY_NAME[name].args if batch else abi.BY_NAME[name].plain_args()
+        extra = ", double *restrict mf_w"
+        call = ", ".join(_arg_name(a) for a in args.split(",")) + ", mf_w"
+        attrs = "noinline, cold, optimize(\"O1\")" if attribute else "noinline"
+        lines = [f"/* {name}: {len(stmts)} statements in {len(parts)} parts, {len(slot)} intermediates passed "
+                 "between them */"]
+        names = []
+        pad = "        " if batch else "    "
+        for k, part in enumerate(parts):
+            fn = f"{self.prefix}_{name}_part{k}"
+            names.append(fn)
+            lines += [f"static __attribute__(({attrs})) void {fn}({args}{extra})", "{",
+                      "    (void)t; (void)y; (void)p; (void)u; (void)mf_w;"]
+            if batch:
+                lines += ["    #pragma omp simd", "    for (int c = 0; c < n; ++c) {"]
+            imported = sorted({d for _, _, used in part for d in used if where[d] != k}, key=slot.get)
+            for d in imported:
+                ctype = "const int" if _is_logical(self._definition(d)) else "const double"
+                lines.append(f"{pad}{ctype} {self.locals[d]} = {at(slot[d])};")
+            for s, line, _ in part:
+                lines.append(pad + line)
+                if s in slot:
+                    lines.append(f"{pad}{at(slot[s])} = {self.locals[s]};")
+            lines += ["    }"] if batch else []
+            lines += ["}", ""]
+        if attribute:
+            lines.append(attribute)
+        lines += [signature, "{"]
+        if batch:
+            self._uses_scratch = True
+            dest = _arg_name(args.split(",")[-1])
+            lines += [f"    double *mf_w = mf_scratch((size_t){max(len(slot), 1)}*(size_t)n);",
+                      f"    if (!mf_w) {{  /* out of memory: NaN results, which the integrator reports */",
+                      f"        for (long k = 0; k < {n_results}L*n; ++k) {dest}[k] = NAN;",
+                      "        return;", "    }"]
+        else:
+            lines.append(f"    double mf_w[{max(len(slot), 1)}];")
+        lines += [f"    {fn}({call});" for fn in names]
+        lines += ["}", ""]
+        return lines
+
+    def _definition(self, s):
+        if self._defs_by_symbol is None:
+            self._defs_by_symbol = dict(self._definitions())
+        return self._defs_by_symbol[s]
 
     def _nla_loops(self) -> list:
         """The NlaSolveBase classes the kernels call, by loop index."""
