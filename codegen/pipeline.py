@@ -15,7 +15,9 @@ Stages, each a function from one representation to the next, each timed:
 from __future__ import annotations
 
 import logging
+import os
 import re
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -203,6 +205,52 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     return src
 
 
+def generate_in_child(run) -> GeneratedSources | None:
+    """``run()`` (a :func:`generate`) in a forked child, which sends back the printed sources; None
+    where it failed, crashed or cannot fork.
+
+    The crash guard (:func:`.frontend.run_guarded`) runs libcellml's stages
+    twice, in a child and then in the caller: half of a cold build's front
+    end.  A build needs only the printed text, so the whole generation runs
+    in the child instead (with no guard of its own) and the caller never
+    touches libcellml.  If the child dies or raises, the caller runs
+    ``run()`` itself, guarded, and gets the ordinary result or error message
+    (so a failure costs the front end twice, as before)."""
+    import pickle
+
+    if os.environ.get("MYOFORGE_NO_CRASH_GUARD") == "1" or not hasattr(os, "fork"):
+        return None
+    prctl = build._prctl()
+    r, w = os.pipe()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: no return from here
+        code = 1
+        try:
+            if prctl is not None:
+                prctl(1, 9)  # PR_SET_PDEATHSIG: SIGKILL when the caller dies, never an orphan at work
+            os.close(r)
+            os.environ["MYOFORGE_NO_CRASH_GUARD"] = "1"
+            src = run()
+            data = pickle.dumps((src.module_name, src.prefix, src.kernel_c, src.kernel_h, src.wrapper_pyx,
+                                 src.timings))
+            with os.fdopen(w, "wb") as pipe:
+                pipe.write(data)
+            code = 0
+        except BaseException:  # noqa: BLE001 - the caller reruns and reports it properly
+            pass
+        os._exit(code)
+    os.close(w)
+    with os.fdopen(r, "rb") as pipe:
+        data = pipe.read()
+    _, status = os.waitpid(pid, 0)
+    if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0 and data):
+        return None
+    module_name, prefix, kernel_c, kernel_h, wrapper_pyx, timings = pickle.loads(data)
+    return GeneratedSources(module_name, prefix, kernel_c, kernel_h, wrapper_pyx, ir=None, timings=timings)
+
+
 def options_of(inputs, parameters, outputs, passes, strict=False, parameter_file=None,
                missing_values: str = "refuse", roles=None) -> dict:
     out = {"inputs": _as_list(inputs), "parameters": _as_list(parameters),
@@ -241,8 +289,13 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
     module_name = f"{stem}_{key[:12]}"
 
     def write_sources(folder):
-        src = generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file,
-                       missing_values, roles)
+        def run():
+            return generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file,
+                            missing_values, roles)
+
+        src = generate_in_child(run)
+        if src is None:  # the child could not: here, with the crash guard, for the ordinary result or error
+            src = run()
         return src.write(folder)
 
     return build.build_cached(key, module_name, write_sources)

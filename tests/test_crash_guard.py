@@ -99,3 +99,28 @@ def test_a_flood_of_issues_is_cut_to_a_readable_message():
     msg = str(CellMLError("big.cellml: the model is not valid CellML", issues))
     assert len(msg.splitlines()) == 1 + CellMLError.SHOWN + 1
     assert "... and 9975 more issues (all in .issues)" in msg and len(msg) < 10000
+
+
+def test_a_build_runs_libcellml_only_in_its_child(monkeypatch, tmp_path):
+    """compile_model generates in a forked child and takes its printed sources: the caller itself never
+    runs libcellml's stages (before, the crash guard's child ran them and then the caller again)."""
+    monkeypatch.setenv("MYOFORGE_CACHE_DIR", str(tmp_path / "cache"))
+    model = tmp_path / "hh_child.cellml"
+    model.write_text(BASE)
+    parent, calls = os.getpid(), []
+    real = frontend._analyse_model
+
+    def spy(*args, **kw):
+        if os.getpid() == parent:
+            calls.append(args[0])
+        return real(*args, **kw)
+
+    monkeypatch.setattr(frontend, "_analyse_model", spy)
+    m = compile_model(model)
+    assert m.N_STATES == 2 and calls == []
+    # a file the child cannot generate: the caller reruns it, guarded, and raises the ordinary error
+    bad = tmp_path / "hh_bad.cellml"
+    bad.write_text(BASE.replace('initial_value="0.36"', 'initial_value="abc"'))
+    with pytest.raises(CellMLError, match="hh_bad.cellml"):
+        compile_model(bad)
+    assert calls, "the caller's own (guarded) run reports the error"
