@@ -189,6 +189,14 @@ def test_info_takes_a_bundled_name_and_names_the_outputs(capsys):
     assert "shorten_fast.cellml" in out and "possible outputs): " in out and "wal_environment/I_ionic_s" in out
 
 
+def test_generate_takes_a_bundled_name_with_its_build_options(tmp_path, capsys):
+    """``generate shorten_fast`` said "CellML file not found"; it prints what the package build prints."""
+    assert main(["generate", "shorten_fast", "-o", str(tmp_path)]) == 0
+    header = (tmp_path / "shorten_fast_kernel.h").read_text()
+    assert "MF_SHORTEN_FAST_N_STATES 56" in header and "MF_SHORTEN_FAST_N_INPUTS 1" in header  # I_HH, models.toml
+    assert "wal_environment/I_HH" in (tmp_path / "shorten_fast.pyx").read_text()
+
+
 def test_roles_for_a_bundled_model_are_refused_not_ignored(capsys):
     rc = main([*CELL, "--output", "wal_environment/I_T"])
     err = capsys.readouterr().err

@@ -143,24 +143,44 @@ def _cmd_info(args):
     return 0
 
 
+def _model_and_options(args):
+    """(CellML file, inputs, parameters, outputs, roles) of the command: a bundled name (e.g.
+    ``shorten_fast``) means its file with the options ``cellml_models/models.toml`` builds it with, to
+    which the command line adds its own."""
+    inputs, parameters, outputs, roles = args.input, args.parameter, args.output, _role_args(args)
+    spec = _bundled_spec(args.model)
+    if spec is None:
+        return args.model, inputs, parameters, outputs, roles
+    file, entry = spec
+    if "all" not in parameters:
+        parameters = list(entry.get("parameters", [])) + [q for q in parameters if q not in entry.get("parameters", [])]
+    inputs = list(entry.get("inputs", [])) + [q for q in inputs if q not in entry.get("inputs", [])]
+    outputs = list(entry.get("outputs", [])) + [q for q in outputs if q not in entry.get("outputs", [])]
+    return file, inputs, parameters, outputs, roles + [("cellml_models/models.toml", entry.get("roles", {}))]
+
+
 def _cmd_generate(args):
     from myoforge.codegen import generate
 
-    src = generate(args.model, args.input, args.parameter, args.output, strict=args.strict,
-                   missing_values=args.missing_values,
-                   parameter_file=args.parameter_file, roles=_role_args(args))
+    model, inputs, parameters, outputs, roles = _model_and_options(args)
+    src = generate(model, inputs, parameters, outputs, strict=args.strict, missing_values=args.missing_values,
+                   parameter_file=args.parameter_file, roles=roles)
     names = src.write(args.o)
     for n in (names[0], names[0].replace(".c", ".h"), names[1]):
         print(Path(args.o) / n)
+    if args.timings:
+        for stage, seconds in src.timings.items():
+            print(f"{stage}: {seconds:.3f} s", file=sys.stderr)
+        print(f"total: {sum(src.timings.values()):.3f} s", file=sys.stderr)
     return 0
 
 
 def _cmd_compile(args):
     from myoforge.codegen import compile_model
 
-    mod = compile_model(args.model, args.input, args.parameter, args.output, strict=args.strict,
-                        missing_values=args.missing_values,
-                        parameter_file=args.parameter_file, roles=_role_args(args))
+    model, inputs, parameters, outputs, roles = _model_and_options(args)
+    mod = compile_model(model, inputs, parameters, outputs, strict=args.strict, missing_values=args.missing_values,
+                        parameter_file=args.parameter_file, roles=roles)
     print(mod.__file__)
     return 0
 
@@ -458,6 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("model")
     _roles(s)
     s.add_argument("-o", required=True, metavar="DIR")
+    s.add_argument("--timings", action="store_true", help="print the seconds of each stage on stderr")
     s.set_defaults(func=_cmd_generate)
 
     s = sub.add_parser("compile", help="build the kernels into the cache and print the module path")
