@@ -198,6 +198,27 @@ def translation_units(kernel_c: Path) -> int:
     return int(m.group(1)) if m else 1
 
 
+def _compiler_failure(kernel_c: Path, output: str) -> str:
+    """What failed: the C compiler (or its crash), and in which generated function, with its size."""
+    crashed = "internal compiler error" in output or "Segmentation fault" in output or "Killed" in output
+    what = ("the C compiler crashed on generated code (an internal compiler error, or killed: out of memory?)"
+            if crashed else "the C compiler failed on generated code")
+    names = re.findall(r"In function [\u2018'`]([A-Za-z_][A-Za-z0-9_]*)[\u2019']", output)
+    if not names:
+        return what
+    name = names[-1]
+    try:
+        lines = kernel_c.read_text(encoding="utf-8").split("\n")
+        start = next(i for i, line in enumerate(lines) if f" {name}(" in line and not line.endswith(";"))
+        end = next(i for i in range(start, len(lines)) if lines[i] == "}")
+        size = f", {end - start + 1} lines of C"
+    except (OSError, StopIteration):
+        size = ""
+    hint = ("; kernels longer than codegen/printers/c.py's SPLIT_* limits are printed in parts, so report the "
+            "model; MYOFORGE_CFLAGS='-O1' may get past it" if crashed else "")
+    return f"{what}, in {name}{size}{hint}"
+
+
 def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx: str) -> Path:
     """Cythonize and compile sources in ``build``; return the extension's path.
 
@@ -222,7 +243,7 @@ def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx:
             raise CompileError(f"the C compiler took more than {COMPILE_TIMEOUT:g} s on generated code and was "
                                "stopped (MYOFORGE_COMPILE_TIMEOUT)", cmd) from None
         if p.returncode != 0:
-            raise CompileError("the C compiler failed on generated code", cmd, out)
+            raise CompileError(_compiler_failure(Path(build) / kernel_c, out), cmd, out)
 
     try:
         cython_cmd = [sys.executable, "-m", "cython", "-3", "--fast-fail", wrapper_pyx, "-o", f"{module_name}_wrap.c"]

@@ -107,3 +107,23 @@ def test_batch_kernels_agree(pair):
             J[i, indices[indptr[i]:indptr[i + 1]]] = jv[indptr[i]:indptr[i + 1], c]
         A = np.eye(whole.N_STATES) - gamma[c] * J
         np.testing.assert_allclose(A @ x_split[:, c], rhs[:, c], rtol=1e-9, atol=1e-9)
+
+
+def test_a_compiler_crash_names_the_function_and_its_size(tmp_path, monkeypatch):
+    """Issue 15: 'if gcc still fails, say which function and how large it was' (a stand-in compiler that
+    crashes the way cc1 did, naming the generated rhs)."""
+    from myoforge.codegen import CompileError, compile_model
+
+    cc = tmp_path / "crashing-cc"
+    cc.write_text('#!/bin/sh\nfor a in "$@"; do case "$a" in *_kernel.c) f="$a";; esac; done\n'
+                  'if [ -n "$f" ]; then n=$(grep -o "mf_[A-Za-z0-9_]*_rhs(" "$f" | head -1 | tr -d "(")\n'
+                  "  printf '%s: In function \\342\\200\\230%s\\342\\200\\231:\\n' \"$f\" \"$n\"\n"
+                  '  echo "$f:9:1: internal compiler error: Segmentation fault"; exit 1; fi\n'
+                  'exec gcc "$@"\n')
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.setenv("MYOFORGE_CACHE_DIR", str(tmp_path / "cache"))
+    with pytest.raises(CompileError) as info:
+        compile_model(HERE / "models" / "hh_small.cellml")
+    first = str(info.value).splitlines()[0]
+    assert "crashed" in first and "_rhs, " in first and " lines of C" in first, first
