@@ -154,14 +154,24 @@ def _prctl():
         return None
 
 
+# The compiler runs under a small shell that is told (PR_SET_PDEATHSIG) when this process dies, even by
+# kill -9, and then kills its whole process group: the driver and cc1, which the driver's own death leaves
+# running (a death signal is not inherited across fork).
+_GUARD = 'trap "kill -KILL 0" TERM; "$@" & wait $!'
+
+
 def _spawn(cmd, cwd, **kw):
     """A compiler process in its own process group, so that it and its children (cc1) can be ended together;
-    on Linux it also gets SIGKILL if this process dies, even by kill -9 (PR_SET_PDEATHSIG)."""
+    on Linux the group is also killed if this process dies, even by kill -9 (see ``_GUARD``)."""
+    if shutil.which(cmd[0]) is None:
+        raise CompileError(f"cannot run {cmd[0]}: not found (install a C compiler, or set CC)", cmd)
     prctl = _prctl()
-    pre = (lambda: prctl(1, 9)) if prctl is not None else None
+    argv, pre = cmd, None
+    if prctl is not None and os.path.exists("/bin/sh"):
+        argv, pre = ["/bin/sh", "-c", _GUARD, "myoforge-build", *cmd], (lambda: prctl(1, 15))  # SIGTERM
     try:
-        return subprocess.Popen(cmd, cwd=cwd, start_new_session=True, preexec_fn=pre, **kw)
-    except FileNotFoundError as exc:
+        return subprocess.Popen(argv, cwd=cwd, start_new_session=True, preexec_fn=pre, **kw)
+    except OSError as exc:
         raise CompileError(f"cannot run {cmd[0]}: {exc}", cmd) from None
 
 

@@ -215,3 +215,52 @@ def test_a_terminated_compile_leaves_no_compiler_running(tmp_path):
     time.sleep(0.5)
     assert _processes_with("br_term_") == []
     assert not list((tmp_path / "cache").glob("*.tmp-*")) or proc.returncode != 0
+
+
+def _processes_with(marker: str) -> list[int]:
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if marker.encode() in (d / "cmdline").read_bytes():
+                    found.append(int(d.name))
+            except OSError:
+                pass
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc").exists(), reason="needs /proc")
+def test_kill_9_during_a_compile_leaves_no_compiler_running(tmp_path):
+    """Hardening item 4: killing the process that builds left gcc's cc1 running.  A stand-in compiler
+    whose long-running child plays cc1 (a grandchild of ours, as cc1 is under the gcc driver)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    import uuid
+
+    marker = f"mf-fake-cc1-{uuid.uuid4().hex}"
+    cc = tmp_path / "slow-cc"
+    cc.write_text(f'#!/bin/sh\ncase "$1" in --version) exec gcc "$@";; esac\n'  # the cache key asks its version
+                  f'"{sys.executable}" -c "import time; time.sleep(300)" {marker} &\nwait\n')
+    cc.chmod(0o755)
+    model = tmp_path / "hh_kill.cellml"
+    model.write_text(MODEL.read_text())
+    env = dict(os.environ, CC=str(cc), MYOFORGE_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.Popen([sys.executable, "-c", f"from myoforge.codegen import compile_model; "
+                             f"compile_model({str(model)!r})"], env=env)
+    try:
+        deadline = time.time() + 120
+        while not _processes_with(marker) and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert _processes_with(marker), "the stand-in compiler never started"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 15
+        while _processes_with(marker) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not _processes_with(marker), "a compiler process outlived the killed build"
+    finally:
+        proc.kill()
+        for pid in _processes_with(marker):
+            os.kill(pid, signal.SIGKILL)
