@@ -48,11 +48,16 @@ def cvode_extension(abi_dir):
 
 
 class BuildKernels(build_ext):
-    def run(self):
+    """build_ext whose extensions are generated: the bundled kernels, the material law and the integrators,
+    cythonized into the build tree.  They are put in place before build_ext's own finalize_options, which
+    then prepares them as it does any distribution's extensions."""
+
+    def finalize_options(self):
         from Cython.Build import cythonize
 
         from build_hooks.bundled import generate_abi, generate_bundled, generate_material, load_codegen
 
+        self.set_undefined_options("build", ("build_temp", "build_temp"))
         codegen = load_codegen()
         gen_dir = os.path.join(os.path.abspath(self.build_temp), "myoforge-generated")
         # the kernels' function types for the runtime's integrators, from codegen/abi.py (never copied by hand)
@@ -79,18 +84,14 @@ class BuildKernels(build_ext):
         cvode = cvode_extension(abi_dir)
         if cvode is not None:
             exts.append(cvode)
-        self.extensions = cythonize(exts, language_level=3, quiet=True, include_path=[abi_dir],
-                                    build_dir=os.path.join(gen_dir, "cython"))
-        for ext in self.extensions:  # what setuptools' finalize_options does per extension
-            ext._full_name = self.get_ext_fullname(ext.name)
-            ext._links_to_dynamic = False
-            ext._needs_stub = False
+        exts = cythonize(exts, language_level=3, quiet=True, include_path=[abi_dir],
+                         build_dir=os.path.join(gen_dir, "cython"))
+        for ext in exts:
             # cythonize drops ``optional``: the generated material kernel may fail to build (the mechanics then
             # uses its NumPy law); the kernels and integrators may not
             ext.optional = ext.name == "myoforge.runtime._material"
-            self.ext_map[ext._full_name] = ext
-            self.ext_map[ext._full_name.split(".")[-1]] = ext
-        super().run()
+        self.distribution.ext_modules = exts
+        super().finalize_options()
 
 
 setup(

@@ -1,7 +1,7 @@
 """Build hook: generate the kernels of every model in ``cellml_models/models.toml``.
 
 Called from ``setup.py``'s ``build_ext`` with the source tree's generator
-(loaded as ``myoforge.codegen`` from ``codegen/``), so the package build and
+(``codegen/`` loaded under a private name, see ``load_codegen``), so the package build and
 on-demand compilation print exactly the same code.  Generated files go to the
 build tree, never into the source tree.
 """
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import importlib.util
 import sys
-import types
 from pathlib import Path
 
 try:
@@ -20,20 +19,22 @@ except ModuleNotFoundError:  # Python 3.10: the build requirements bring tomli
 ROOT = Path(__file__).resolve().parent.parent
 
 
+BUILD_NAME = "_myoforge_build_codegen"  # codegen/ under a private name: nothing poses as the myoforge package
+
+
 def load_codegen():
-    """Import ``codegen/`` as ``myoforge.codegen`` without installing the package."""
-    if "myoforge.codegen" in sys.modules:
-        return sys.modules["myoforge.codegen"]
-    if "myoforge" not in sys.modules:
-        pkg = types.ModuleType("myoforge")
-        pkg.__path__ = []
-        sys.modules["myoforge"] = pkg
+    """Import the source tree's ``codegen/`` for the build, without installing the package.
+
+    ``codegen`` uses only relative imports inside itself, so it loads as a
+    top-level package of its own (``BUILD_NAME``); no ``myoforge`` package is
+    faked in ``sys.modules``, and an installed myoforge is never touched."""
+    if BUILD_NAME in sys.modules:
+        return sys.modules[BUILD_NAME]
     spec = importlib.util.spec_from_file_location(
-        "myoforge.codegen", ROOT / "codegen" / "__init__.py",
-        submodule_search_locations=[str(ROOT / "codegen")],
+        BUILD_NAME, ROOT / "codegen" / "__init__.py", submodule_search_locations=[str(ROOT / "codegen")],
     )
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["myoforge.codegen"] = mod
+    sys.modules[BUILD_NAME] = mod
     spec.loader.exec_module(mod)
     return mod
 
@@ -70,7 +71,7 @@ def generate_abi(out_dir) -> str:
     import importlib
 
     load_codegen()
-    abi = importlib.import_module("myoforge.codegen.abi")
+    abi = importlib.import_module(f"{BUILD_NAME}.abi")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, text in (("kernel_abi.h", abi.runtime_header()), ("kernel_abi.pxd", abi.runtime_pxd())):
@@ -93,7 +94,7 @@ def generate_material(out_dir) -> str:
                                      ("codegen/material.py", "codegen/printers/c.py"))).hexdigest()
     if not (c_file.exists() and stamp.exists() and stamp.read_text() == digest):
         print("myoforge build hook: generating the mechanics material kernel", flush=True)
-        src, header = importlib.import_module("myoforge.codegen.material").material_c_source("thesis")
+        src, header = importlib.import_module(f"{BUILD_NAME}.material").material_c_source("thesis")
         (out_dir / "material_thesis.h").write_text(header)
         c_file.write_text(src)
         stamp.write_text(digest)
