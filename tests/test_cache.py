@@ -264,3 +264,40 @@ def test_kill_9_during_a_compile_leaves_no_compiler_running(tmp_path):
         proc.kill()
         for pid in _processes_with(marker):
             os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not Path("/proc").exists(), reason="needs /proc")
+def test_kill_9_of_check_ends_its_workers_and_their_compilers(tmp_path):
+    """Hardening item 4: killing ``myoforge check`` left its workers, and their gcc, running."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    import uuid
+
+    marker = f"mf-fake-cc1-{uuid.uuid4().hex}"
+    cc = tmp_path / "slow-cc"
+    cc.write_text(f'#!/bin/sh\ncase "$1" in --version) exec gcc "$@";; esac\n'
+                  f'"{sys.executable}" -c "import time; time.sleep(300)" {marker} &\nwait\n')
+    cc.chmod(0o755)
+    folder = tmp_path / "models"
+    folder.mkdir()
+    (folder / "hh_check_kill.cellml").write_text(MODEL.read_text())
+    env = dict(os.environ, CC=str(cc), MYOFORGE_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.Popen([sys.executable, "-m", "myoforge", "check", str(folder), "--quiet"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not _processes_with(marker) and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert _processes_with(marker), "the stand-in compiler never started"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 15
+        while _processes_with(marker) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not _processes_with(marker), "a compiler outlived the killed check"
+    finally:
+        proc.kill()
+        for pid in _processes_with(marker):
+            os.kill(pid, signal.SIGKILL)

@@ -100,7 +100,22 @@ def check_one(path, duration: float = 1.0, strict: bool = False, parameter_file=
     return row
 
 
-def _worker(path, duration, strict, parameter_file, conn):
+def _die_with(parent: int) -> None:
+    """End this worker when ``check`` dies, even by kill -9 (Linux: PR_SET_PDEATHSIG); its compilers
+    then go with it (codegen/build.py's guard), rather than running on for a model nobody waits for."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, 9)
+    except Exception:  # noqa: BLE001 - not Linux/glibc: the parent's own cleanup still applies
+        return
+    if os.getppid() != parent:  # check died before the death signal was armed
+        os._exit(1)
+
+
+def _worker(path, duration, strict, parameter_file, conn, parent=None):
+    if parent is not None:
+        _die_with(parent)
     try:
         row = check_one(path, duration, strict, parameter_file)
     except BaseException:  # noqa: BLE001
@@ -124,8 +139,8 @@ def run_check(paths, jobs: int | None = None, timeout: float = 300.0, duration: 
             while pending and len(running) < jobs:
                 path = pending.popleft()
                 recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_worker, args=(str(path), duration, strict, parameter_file, send),
-                                   daemon=True)
+                proc = ctx.Process(target=_worker, args=(str(path), duration, strict, parameter_file, send,
+                                                         os.getpid()), daemon=True)
                 proc.start()
                 send.close()
                 running[proc] = (path, recv, time.monotonic())
