@@ -294,6 +294,9 @@ def run_guarded(work, path, what: str = "libcellml") -> None:
         return
     import tempfile
 
+    from .build import _prctl
+
+    prctl = _prctl()
     r, w = os.pipe()
     with tempfile.TemporaryFile() as err:
         sys.stdout.flush()
@@ -301,6 +304,8 @@ def run_guarded(work, path, what: str = "libcellml") -> None:
         pid = os.fork()
         if pid == 0:  # the child: no return from here
             try:
+                if prctl is not None:
+                    prctl(1, 9)  # PR_SET_PDEATHSIG: killed with the caller (a timeout or kill left it running)
                 import faulthandler
 
                 faulthandler.disable()  # its dump would bury libcellml's own last words

@@ -35,6 +35,36 @@ def _read_text(path: Path) -> str:
         raise CellMLError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
 
 
+# libcellml's validator takes time that grows with the square of the number of units definitions (10,000
+# took 11 s, 40,000 took 87 s: a 20 MB file of them ran for over 10 minutes) and of the variables of one
+# component (10,000: 1.7 s).  Real models have a few hundred units and a few thousand variables at most.
+LIMITS = {"units": ("MYOFORGE_MAX_UNITS", 2000, "units definitions"),
+          "variable": ("MYOFORGE_MAX_VARIABLES", 50000, "variables in one component")}
+
+
+def _limit(kind: str) -> int:
+    import os
+
+    env, default, _ = LIMITS[kind]
+    try:
+        return int(os.environ.get(env, default))
+    except ValueError:
+        raise CellMLError(f"${env} must be a whole number, not {os.environ[env]!r}") from None
+
+
+def _check_size(path: Path, root: ET.Element) -> None:
+    """Refuse a file whose validation would take unbounded time, before libcellml sees it."""
+    units = sum(1 for e in root.iter() if e.tag.rpartition("}")[2] == "units" and _namespace(e.tag) in CELLML_NAMESPACES)
+    worst = max((sum(1 for v in c if v.tag.rpartition("}")[2] == "variable") for c in root.iter()
+                 if c.tag.rpartition("}")[2] == "component"), default=0)
+    for kind, count in (("units", units), ("variable", worst)):
+        env, _, what = LIMITS[kind]
+        if count > _limit(kind):
+            raise CellMLError(f"{path}: {count} {what}, over the limit of {_limit(kind)}: libcellml's "
+                              f"validation time grows with the square of their number (10,000 units took 11 s, "
+                              f"40,000 took 87 s); set ${env} to raise the limit")
+
+
 def _xml_root(path: Path, text: str) -> ET.Element:
     if "<!ENTITY" in _mask(text):
         raise CellMLError(
@@ -42,12 +72,14 @@ def _xml_root(path: Path, text: str) -> ET.Element:
             "(entity expansion and external entities are a security risk)"
         )
     try:
-        return ET.fromstring(text)
+        root = ET.fromstring(text)
     except ET.ParseError as exc:
         line = exc.position[0] if exc.position else None
         raise CellMLError(
             f"{path}: not well-formed XML", [Issue("error", str(exc), str(path), line=line)]
         ) from None
+    _check_size(path, root)
+    return root
 
 
 def _namespace(tag: str) -> str:

@@ -124,3 +124,42 @@ def test_a_build_runs_libcellml_only_in_its_child(monkeypatch, tmp_path):
     with pytest.raises(CellMLError, match="hh_bad.cellml"):
         compile_model(bad)
     assert calls, "the caller's own (guarded) run reports the error"
+
+
+def test_the_guard_child_dies_with_its_caller(tmp_path):
+    """A caller killed while libcellml ran in the guard's child (a timeout, kill -9) left the child
+    running for minutes; it now gets SIGKILL with its caller (PR_SET_PDEATHSIG)."""
+    import time
+
+    f = tmp_path / "slow_to_validate.cellml"  # 30,000 units: libcellml's validator takes about a minute
+    f.write_text('<?xml version="1.0"?>\n<model xmlns="http://www.cellml.org/cellml/2.0#" name="m">\n'
+                 + "".join(f'<units name="u{i}"/>\n' for i in range(30000)) + "</model>\n")
+    env = dict(os.environ, MYOFORGE_MAX_UNITS="1000000")
+    proc = subprocess.Popen([sys.executable, "-c", f"from myoforge.codegen.pipeline import describe; "
+                             f"describe({str(f)!r})"], env=env)
+
+    def children():
+        out = []
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == proc.pid:
+                    out.append(int(d.name))
+            except (OSError, ValueError, IndexError):
+                pass
+        return out
+
+    try:
+        deadline = time.time() + 60
+        while not children() and time.time() < deadline:
+            time.sleep(0.1)
+        kids = children()
+        assert kids, "no guard child appeared"
+        time.sleep(3)  # into libcellml's validation (between its stages a dead caller's pipe ends the child)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 10
+        while any(Path(f"/proc/{k}").exists() for k in kids) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not any(Path(f"/proc/{k}").exists() for k in kids), "the guard's child outlived its caller"
+    finally:
+        proc.kill()

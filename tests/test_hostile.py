@@ -172,3 +172,16 @@ def test_a_parser_error_names_the_line_and_the_path_once(tmp_path):
     assert f"line {line}: component 'stimulus', variable 'start'" in message and "bogus" in message
     assert message.count(str(bad)) == 1
     assert info.value.issues[0].line == line
+
+
+def test_a_file_whose_validation_would_take_unbounded_time_is_refused_quickly(tmp_path):
+    """Hardening item 3: a 20 MB file of sibling units definitions ran libcellml's validator for over
+    10 minutes (its time grows with the square of their number); now one line, before libcellml."""
+    from myoforge.codegen import CellMLError
+    from myoforge.codegen.pipeline import describe
+
+    f = tmp_path / "many_units.cellml"
+    f.write_text('<?xml version="1.0"?>\n<model xmlns="http://www.cellml.org/cellml/2.0#" name="m">\n'
+                 + "".join(f'<units name="u{i}"/>\n' for i in range(20000)) + "</model>\n")
+    with pytest.raises(CellMLError, match=r"20000 units definitions, over the limit of 2000.*MYOFORGE_MAX_UNITS"):
+        describe(f)  # libcellml's validator alone took 22 s on this file
