@@ -229,10 +229,9 @@ def _processes_with(marker: str) -> list[int]:
     return found
 
 
-@pytest.mark.skipif(not Path("/proc").exists(), reason="needs /proc")
-def test_kill_9_during_a_compile_leaves_no_compiler_running(tmp_path):
-    """Hardening item 4: killing the process that builds left gcc's cc1 running.  A stand-in compiler
-    whose long-running child plays cc1 (a grandchild of ours, as cc1 is under the gcc driver)."""
+def _kill_9_leaves_no_compiler(tmp_path, command, model_folder):
+    """Run ``command`` with a stand-in compiler whose child plays cc1 (a grandchild, as cc1 is under the gcc
+    driver); kill -9 it once the child runs; assert the child is gone within seconds."""
     import signal
     import subprocess
     import sys
@@ -244,11 +243,10 @@ def test_kill_9_during_a_compile_leaves_no_compiler_running(tmp_path):
     cc.write_text(f'#!/bin/sh\ncase "$1" in --version) exec gcc "$@";; esac\n'  # the cache key asks its version
                   f'"{sys.executable}" -c "import time; time.sleep(300)" {marker} &\nwait\n')
     cc.chmod(0o755)
-    model = tmp_path / "hh_kill.cellml"
-    model.write_text(MODEL.read_text())
+    model_folder.mkdir(exist_ok=True)
+    (model_folder / "hh_kill.cellml").write_text(MODEL.read_text())
     env = dict(os.environ, CC=str(cc), MYOFORGE_CACHE_DIR=str(tmp_path / "cache"))
-    proc = subprocess.Popen([sys.executable, "-c", f"from myoforge.codegen import compile_model; "
-                             f"compile_model({str(model)!r})"], env=env)
+    proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 120
         while not _processes_with(marker) and time.time() < deadline and proc.poll() is None:
@@ -259,7 +257,7 @@ def test_kill_9_during_a_compile_leaves_no_compiler_running(tmp_path):
         deadline = time.time() + 15
         while _processes_with(marker) and time.time() < deadline:
             time.sleep(0.2)
-        assert not _processes_with(marker), "a compiler process outlived the killed build"
+        assert not _processes_with(marker), "a compiler process outlived the killed process"
     finally:
         proc.kill()
         for pid in _processes_with(marker):
@@ -267,37 +265,19 @@ def test_kill_9_during_a_compile_leaves_no_compiler_running(tmp_path):
 
 
 @pytest.mark.skipif(not Path("/proc").exists(), reason="needs /proc")
+def test_kill_9_during_a_compile_leaves_no_compiler_running(tmp_path):
+    """Hardening item 4: killing the process that builds left gcc's cc1 running."""
+    import sys
+
+    model = tmp_path / "models" / "hh_kill.cellml"
+    _kill_9_leaves_no_compiler(tmp_path, [sys.executable, "-c", f"from myoforge.codegen import compile_model; "
+                                          f"compile_model({str(model)!r})"], model.parent)
+
+
+@pytest.mark.skipif(not Path("/proc").exists(), reason="needs /proc")
 def test_kill_9_of_check_ends_its_workers_and_their_compilers(tmp_path):
     """Hardening item 4: killing ``myoforge check`` left its workers, and their gcc, running."""
-    import signal
-    import subprocess
     import sys
-    import time
-    import uuid
 
-    marker = f"mf-fake-cc1-{uuid.uuid4().hex}"
-    cc = tmp_path / "slow-cc"
-    cc.write_text(f'#!/bin/sh\ncase "$1" in --version) exec gcc "$@";; esac\n'
-                  f'"{sys.executable}" -c "import time; time.sleep(300)" {marker} &\nwait\n')
-    cc.chmod(0o755)
     folder = tmp_path / "models"
-    folder.mkdir()
-    (folder / "hh_check_kill.cellml").write_text(MODEL.read_text())
-    env = dict(os.environ, CC=str(cc), MYOFORGE_CACHE_DIR=str(tmp_path / "cache"))
-    proc = subprocess.Popen([sys.executable, "-m", "myoforge", "check", str(folder), "--quiet"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 120
-        while not _processes_with(marker) and time.time() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-        assert _processes_with(marker), "the stand-in compiler never started"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        deadline = time.time() + 15
-        while _processes_with(marker) and time.time() < deadline:
-            time.sleep(0.2)
-        assert not _processes_with(marker), "a compiler outlived the killed check"
-    finally:
-        proc.kill()
-        for pid in _processes_with(marker):
-            os.kill(pid, signal.SIGKILL)
+    _kill_9_leaves_no_compiler(tmp_path, [sys.executable, "-m", "myoforge", "check", str(folder), "--quiet"], folder)
