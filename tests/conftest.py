@@ -13,13 +13,14 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
 SHORTEN = ROOT / "cellml_models" / "shorten_fast.cellml"
-SHARED = ROOT.parent / "shared" / "cellml" / "devset"
+# the Physiome Model Repository development set, carried by the tests (tests/models/devset/README.md)
+SHARED = HERE / "models" / "devset"
 
 
 def devset_model(key: str) -> Path:
     hits = sorted(glob.glob(str(SHARED / f"*{key}*" / "data" / "*.cellml")))
-    if not hits:
-        pytest.skip(f"devset model '{key}' not found under {SHARED}")
+    if len(hits) != 1:
+        raise LookupError(f"devset key '{key}' matches {len(hits)} files under {SHARED}")
     return Path(hits[0])
 
 

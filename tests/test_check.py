@@ -43,8 +43,6 @@ def _key(path):
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    if not SHARED.exists():
-        pytest.skip(f"no devset at {SHARED}")
     out = tmp_path_factory.mktemp("check") / "devset.jsonl"
     r = subprocess.run([sys.executable, "-m", "myoforge", "check", str(SHARED), "--report", str(out),
                         "--timeout", "400", "--quiet"], capture_output=True, text=True, timeout=3000)

@@ -12,7 +12,7 @@ from myoforge.runtime import Kernel, PulseTrain, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ROOT / "cellml_models" / "shorten_slow.cellml"
-DAVIDSON = ROOT.parent / "shared" / "cellml" / "shorten_2007_slow_twitch_davidson_2014.cellml"
+DAVIDSON = ROOT / "tests" / "models" / "shorten_2007_slow_twitch_davidson_2014.cellml"
 AUTHORS_VALUES = ROOT / "tests" / "reference" / "davidson_2014_slow_values.json"
 
 
@@ -71,8 +71,6 @@ def test_values_are_the_cellml_authors_slow_twitch_file():
 
 
 def test_the_stored_values_are_the_authors_file():
-    if not DAVIDSON.exists():
-        pytest.skip(f"{DAVIDSON} not found (the comparison above uses the stored values)")
     assert _initial_values(DAVIDSON) == _authors_values()
 
 

@@ -3,9 +3,10 @@
     python3 tests/reference/make_davidson_slow_values.py
 
 Every initial value (parameters and states) of J. Davidson's 2014 slow-twitch CellML file
-(../shared/cellml/shorten_2007_slow_twitch_davidson_2014.cellml; provenance in that folder's README),
+(tests/models/shorten_2007_slow_twitch_davidson_2014.cellml, a copy of the file in ../shared/cellml; provenance in
+tests/models/README.md),
 read from the file's text outside comments, not by myoforge.  tests/test_slow_model.py compares the
-bundled shorten_slow.cellml against it, so that the comparison runs in a clone without ../shared.
+bundled shorten_slow.cellml against it, and also checks that the copy still gives these values.
 """
 from __future__ import annotations
 

@@ -23,7 +23,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
-DEVSET = HERE.parent.parent.parent / "shared" / "cellml" / "devset"
+DEVSET = HERE.parent / "models" / "devset"  # a copy of ../shared/cellml/devset (tests/models/README.md)
 OUT = HERE / "devset"
 
 # key (unique part of the devset folder name) -> duration in the model's own time units
