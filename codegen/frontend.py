@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,9 @@ class AnalysedModel:
     analyser_model: libcellml.AnalyserModel
     externals: list[str] = field(default_factory=list)
     warnings: list[Issue] = field(default_factory=list)
+    text: str = ""                                  # the model file's text as parsed (after the repairs)
+    strict: bool = False
+    timings: dict = field(default_factory=dict)     # seconds per front-end stage (parse, validate, analyse)
 
     @property
     def type(self) -> str:
@@ -138,10 +142,13 @@ def apply_values(model, values: dict, file: str, source: str) -> list[Issue]:
 
 
 def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
-                values_source: str = "") -> tuple[libcellml.Model, list[Path], str, list[Issue]]:
-    """Parse (and flatten, if it imports) a CellML file, after the lenient repairs unless ``strict``."""
+                values_source: str = "", text_out: list | None = None) -> tuple[libcellml.Model, list[Path], str, list[Issue]]:
+    """Parse (and flatten, if it imports) a CellML file, after the lenient repairs unless ``strict``
+    (``text_out``, a list, receives the text that was parsed)."""
     path = Path(path)
     text, notes = read_model_text(path, strict)
+    if text_out is not None:
+        text_out.append(text)
     root = _xml_root(path, text)
     version = CELLML_NAMESPACES.get(_namespace(root.tag))
     if version is None or not root.tag.endswith("}model"):
@@ -375,32 +382,80 @@ def analyse_model(path: str | os.PathLike, externals: list[str] = (), strict: bo
     number}``, e.g. from a parameter file) sets initial values before analysis.
     The libcellml stages run in a child process first (:func:`run_guarded`)."""
     run_guarded(lambda stage: _analyse_model(path, externals, strict, values, values_source, stage), path)
-    return _analyse_model(path, externals, strict, values, values_source)
+    timings: dict = {}
+    clock = {"stage": None, "t": time.perf_counter()}
+
+    def stage(name):
+        now = time.perf_counter()
+        if clock["stage"] is not None:
+            timings[clock["stage"]] = timings.get(clock["stage"], 0.0) + now - clock["t"]
+        clock["stage"], clock["t"] = name, now
+
+    try:
+        analysed = _analyse_model(path, externals, strict, values, values_source, stage)
+    finally:
+        stage(None)
+    analysed.timings = timings
+    return analysed
 
 
-def _analyse_model(path, externals=(), strict=False, values=None, values_source="", stage=lambda name: None):
-    stage("parse")
-    model, files, version, warnings = parse_model(path, strict, values, values_source)
-    path = Path(path)
-    stage("validate")
-    validator = libcellml.Validator()
-    validator.validateModel(model)
-    v_issues = _collect(validator, str(path))
-    if any(i.level == "error" for i in v_issues):
-        v_issues = locate_issues(v_issues, read_model_text(path, strict)[0])
-    if not strict and any(i.level == "error" and "non-matching units" in i.message for i in v_issues):
-        v_issues = _pass_unconverted(model, v_issues, validator, str(path))
-    v_errors = [i for i in v_issues if i.level == "error"]
-    if v_errors:
-        raise CellMLError(f"{path}: the model is not valid CellML", v_errors)
-    warnings += [i for i in v_issues if i.level == "warning"]
+def front_end(path: str | os.PathLike, inputs=(), strict: bool = False, values=None,
+              values_source: str = "") -> AnalysedModel:
+    """Stage 1 of the chain: the file as libcellml analyses it, for a model with these ``inputs``.
 
-    stage("analyse")
+    The model is analysed as it is; only if that fails (say an input has no
+    equation, which leaves the model under-constrained) is it analysed again
+    with the inputs declared as libcellml external variables.  The result's
+    ``timings`` hold the seconds of each libcellml stage, summed over both
+    tries (the guard's child excluded)."""
+    t0 = time.perf_counter()
+    try:
+        return analyse_model(path, [], strict, values, values_source)
+    except CellMLError:
+        if not inputs:
+            raise
+        first = time.perf_counter() - t0
+    analysed = analyse_model(path, list(inputs), strict, values, values_source)
+    analysed.timings["first try"] = first
+    return analysed
+
+
+def _analyse(model, externals, path):
     analyser = libcellml.Analyser()
     for qname in externals:
         var = find_variable(model, qname, str(path))
         analyser.addExternalVariable(libcellml.AnalyserExternalVariable(var))
     analyser.analyseModel(model)
+    return analyser
+
+
+def _analyse_model(path, externals=(), strict=False, values=None, values_source="", stage=lambda name: None):
+    stage("parse")
+    text_out: list = []
+    model, files, version, warnings = parse_model(path, strict, values, values_source, text_out)
+    path = Path(path)
+    # libcellml's analyser validates the model itself first (as long as the validator alone) and, if the
+    # validator finds any issue, returns INVALID with the validator's issues.  So a valid model is analysed
+    # straight away, and only a model the analyser calls INVALID is validated here, for our own reading of
+    # the validator's issues (their lines, the lenient units repair) and then analysed again.
+    stage("analyse")
+    analyser = _analyse(model, externals, path)
+    if analyser.analyserModel().type() == libcellml.AnalyserModel.Type.INVALID:
+        stage("validate")
+        validator = libcellml.Validator()
+        validator.validateModel(model)
+        v_issues = _collect(validator, str(path))
+        if any(i.level == "error" for i in v_issues):
+            v_issues = locate_issues(v_issues, text_out[0])
+        if not strict and any(i.level == "error" and "non-matching units" in i.message for i in v_issues):
+            v_issues = _pass_unconverted(model, v_issues, validator, str(path))
+        v_errors = [i for i in v_issues if i.level == "error"]
+        if v_errors:
+            raise CellMLError(f"{path}: the model is not valid CellML", v_errors)
+        warnings += [i for i in v_issues if i.level == "warning"]
+        if v_issues:  # the analyser's INVALID was the validator's: analyse the (repaired) model again
+            stage("analyse")
+            analyser = _analyse(model, externals, path)
     a_issues = _collect(analyser, str(path))
     a_errors = [i for i in a_issues if i.level == "error"]
     am = analyser.analyserModel()
@@ -419,4 +474,4 @@ def _analyse_model(path, externals=(), strict=False, values=None, values_source=
             "myoforge generates kernels for ODE, ALGEBRAIC, DAE and NLA models"
         )
     warnings += [i for i in a_issues if i.level == "warning"]
-    return AnalysedModel(path, files, version, model, am, list(externals), warnings)
+    return AnalysedModel(path, files, version, model, am, list(externals), warnings, text_out[0], bool(strict))

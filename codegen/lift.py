@@ -15,7 +15,7 @@ import sympy as sp
 
 from .errors import CellMLError, Issue, UnsupportedModelError
 from .functions import Exp, IfElse, nla_solver, power
-from .frontend import AnalysedModel, analyse_model, find_variable
+from .frontend import AnalysedModel, find_variable
 from .ir import ModelIR, Var, dependency_order, topological_sort
 
 A = libcellml.AnalyserEquationAst.Type
@@ -365,17 +365,14 @@ ALL_PARAMETERS = "all"  # parameters=["all"]: keep every literal constant a run-
 
 
 def lift_model(
-    path,
+    analysed: AnalysedModel,
     inputs=(),
     parameters=(),
     outputs=(),
     name: str | None = None,
-    strict: bool = False,
-    values=None,
-    values_source: str = "",
     roles=None,
 ) -> ModelIR:
-    """Analyse ``path`` and build the IR with the given roles.
+    """Stage 2 of the chain: the IR of an analysed model (:func:`.frontend.front_end`) with these roles.
 
     ``parameters`` may hold ``"all"``: every literal constant (not an input)
     stays a parameter, settable at run time without recompiling.
@@ -384,31 +381,22 @@ def lift_model(
     it depends on time only, is kept as the built-in default, e.g. a model's
     stimulus); ``parameters`` are constants kept symbolic; ``outputs`` are
     algebraic variables the ``outputs`` kernel computes.  Names are
-    ``component/variable``.
-
-    The model is analysed as it is; only if that fails (say an input has no
-    equation, which leaves the model under-constrained) is it analysed again
-    with the inputs declared as libcellml external variables.  ``strict`` and
-    ``values`` are passed to :func:`.frontend.analyse_model`.
+    ``component/variable``.  The front end must have been given the same
+    ``inputs`` (it analyses the model again with them as external variables
+    when the model cannot be analysed without).
 
     ``roles`` (a dict or ``[(source, dict), ...]``, see :mod:`.roles`) name the
     variables the tissue runtimes couple to; a stimulus role becomes an input
     and a capacitance role a parameter if they are not already."""
-    opts = {"strict": strict, "values": values, "values_source": values_source}
-    try:
-        analysed = analyse_model(path, [], **opts)
-        externalised = False
-    except CellMLError:
-        if not inputs:
-            raise
-        analysed = analyse_model(path, list(inputs), **opts)
-        externalised = True
+    if not isinstance(analysed, AnalysedModel):
+        raise TypeError(f"lift_model takes the front end's AnalysedModel (frontend.front_end(path, inputs)), "
+                        f"not {type(analysed).__name__}")
+    externalised = bool(analysed.externals)
     file = str(analysed.path)
     voi, states, constants, assignments, rates, meta = _lift_equations(analysed)
-    from .frontend import read_model_text
     from .roles import resolve
 
-    resolved, role_notes = resolve(analysed, roles, read_model_text(path, strict)[0])
+    resolved, role_notes = resolve(analysed, roles, analysed.text)
     inputs, parameters = list(inputs), list(parameters)
     given = {"input": {_canonical(analysed, q) for q in inputs},
              "parameter": {_canonical(analysed, q) for q in parameters if q != ALL_PARAMETERS}}

@@ -14,6 +14,7 @@ Stages, each a function from one representation to the next, each timed:
 """
 from __future__ import annotations
 
+import json
 import logging
 import os
 import re
@@ -159,6 +160,17 @@ def values_for(path, strict: bool = False, parameter_file=None, missing_values: 
     return values, source
 
 
+def lift_file(path, inputs=(), parameters=(), outputs=(), strict: bool = False, values=None, values_source: str = "",
+              roles=None):
+    """Stages 1 and 2 for a file: :func:`.frontend.front_end`, then :func:`.lift.lift_model` (the IR)."""
+    from .frontend import front_end
+    from .lift import lift_model
+
+    inputs = _as_list(inputs)
+    return lift_model(front_end(path, inputs, strict, values, values_source), inputs, _as_list(parameters),
+                      _as_list(outputs), roles=roles)
+
+
 def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None = None,
              passes=DEFAULT_PASSES, strict: bool = False, parameter_file=None,
              missing_values: str = "refuse", roles=None) -> GeneratedSources:
@@ -173,16 +185,25 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     ({role: "component/variable"} or [(source, {...})]) name the variables the
     fibre and the muscle couple to (:mod:`.roles`), before the parameter file's
     ``[roles]`` table and the file's oxmeta annotations."""
+    from .frontend import front_end
     from .lift import lift_model
     from .passes import run_passes
     from .printers import KernelSource, wrapper_source
 
+    # the chain: file -> front end (libcellml) -> lift (sympy IR) -> passes -> printers; each stage takes
+    # the one before's output and reports its seconds
     timings: dict = {}
     t0 = time.perf_counter()
     values, source = values_for(path, strict, parameter_file, missing_values)
-    ir = lift_model(path, _as_list(inputs), _as_list(parameters), _as_list(outputs), strict=strict,
-                    values=values, values_source=source, roles=role_sources(roles, parameter_file))
-    timings["parse+analyse+lift"] = time.perf_counter() - t0
+    if missing_values != "refuse":
+        timings["missing values"] = time.perf_counter() - t0
+    inputs = _as_list(inputs)
+    analysed = front_end(path, inputs, strict, values, source)
+    timings.update({f"front end: {k}": v for k, v in analysed.timings.items()})
+    t0 = time.perf_counter()
+    ir = lift_model(analysed, inputs, _as_list(parameters), _as_list(outputs),
+                    roles=role_sources(roles, parameter_file))
+    timings["lift"] = time.perf_counter() - t0
     ir = run_passes(ir, tuple(passes), timings)
     mod = module_name or module_name_for(Path(path).stem)
     prefix = "mf_" + mod
@@ -296,7 +317,9 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
         src = generate_in_child(run)
         if src is None:  # the child could not: here, with the crash guard, for the ordinary result or error
             src = run()
-        return src.write(folder)
+        names = src.write(folder)
+        (Path(folder) / build.TIMINGS).write_text(json.dumps({"generate": src.timings}, indent=1) + "\n")
+        return names
 
     return build.build_cached(key, module_name, write_sources)
 
@@ -321,10 +344,9 @@ def describe(path, strict: bool = False, parameter_file=None, roles=None) -> dic
         reach[sym] = fs
         if t in fs and not (fs & state_syms):
             time_only.append(meta[sym].qname)
-    from .frontend import read_model_text
     from .roles import candidates, resolve
 
-    found, notes = resolve(analysed, role_sources(roles, parameter_file), read_model_text(path, strict)[0])
+    found, notes = resolve(analysed, role_sources(roles, parameter_file), analysed.text)
     pools = {"voltage": [s.qname for s in states], "stimulus": time_only + [meta[s].qname for s in constants],
              "capacitance": [meta[s].qname for s in constants]}
     roles = {}

@@ -12,7 +12,7 @@ import pytest
 import libcellml
 from myoforge.codegen import CellMLError, compile_model
 from myoforge.codegen import frontend
-from myoforge.codegen.lift import lift_model
+from myoforge.codegen.pipeline import lift_file
 
 SMALL = Path(__file__).parent / "models" / "hh_small.cellml"
 BASE = SMALL.read_text()
@@ -39,7 +39,7 @@ def test_out_of_range_numbers_are_refused_with_line_component_and_variable(tmp_p
     f = tmp_path / "bad.cellml"
     f.write_text(text)
     with pytest.raises(CellMLError) as info:
-        lift_model(f)
+        lift_file(f)
     hit = [i for i in info.value.issues if fragment in i.message]
     assert hit, [str(i) for i in info.value.issues]
     assert hit[0].line == line and hit[0].variable == variable
@@ -51,7 +51,7 @@ def test_numbers_in_comments_and_an_entity_in_a_comment_are_not_refused(tmp_path
     f = tmp_path / "ok.cellml"
     f.write_text(BASE.replace('<component name="membrane">',
                               '<!-- <cn>1e400</cn> <!ENTITY x "y"> --><component name="membrane">'))
-    assert lift_model(f).n_states == 2
+    assert lift_file(f).n_states == 2
 
 
 def test_the_cli_refuses_an_out_of_range_number_with_exit_2_and_no_cache_litter(tmp_path):

@@ -1,4 +1,5 @@
 """Bad input: clear errors naming file, component and variable; CLI exits non-zero without traceback."""
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -6,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from myoforge.codegen import CellMLError
-from myoforge.codegen.lift import lift_model
+from myoforge.codegen.pipeline import lift_file
 from conftest import SHORTEN, devset_model
 
 HERE = Path(__file__).parent
@@ -19,14 +20,14 @@ def _cli(*args):
 
 def test_missing_file(tmp_path):
     with pytest.raises(CellMLError, match="not found"):
-        lift_model(tmp_path / "nope.cellml")
+        lift_file(tmp_path / "nope.cellml")
 
 
 def test_not_xml(tmp_path):
     f = tmp_path / "bad.cellml"
     f.write_text("<model><unclosed></model>")
     with pytest.raises(CellMLError, match="not well-formed XML") as info:
-        lift_model(f)
+        lift_file(f)
     assert str(f) in str(info.value)
 
 
@@ -34,25 +35,25 @@ def test_not_cellml(tmp_path):
     f = tmp_path / "x.cellml"
     f.write_text('<?xml version="1.0"?><html xmlns="http://www.w3.org/1999/xhtml"/>')
     with pytest.raises(CellMLError, match="not a CellML model"):
-        lift_model(f)
+        lift_file(f)
 
 
 def test_unknown_variable_names_component_and_alternatives():
     with pytest.raises(CellMLError, match="component 'wal_environment' has no variable 'I_HHx'"):
-        lift_model(SHORTEN, inputs=["wal_environment/I_HHx"])
+        lift_file(SHORTEN, inputs=["wal_environment/I_HHx"])
     with pytest.raises(CellMLError, match="no component 'nowhere'"):
-        lift_model(SHORTEN, parameters=["nowhere/x"])
+        lift_file(SHORTEN, parameters=["nowhere/x"])
 
 
 def test_parameter_must_be_a_constant():
     with pytest.raises(CellMLError, match="cannot be a parameter"):
-        lift_model(SHORTEN, parameters=["wal_environment/vS"])
+        lift_file(SHORTEN, parameters=["wal_environment/vS"])
 
 
 def test_unresolvable_import_is_reported_by_name():
     path = devset_model("bg-ca-leak")
     with pytest.raises(CellMLError) as info:
-        lift_model(path)
+        lift_file(path)
     msg = str(info.value)
     assert "imported file" in msg and "not found" in msg and path.name in msg
 
@@ -60,7 +61,7 @@ def test_unresolvable_import_is_reported_by_name():
 def test_libcellml_rejection_names_variable():
     path = devset_model("bertram-sherman")  # state V used in an ODE but not initialised
     with pytest.raises(CellMLError) as info:
-        lift_model(path)
+        lift_file(path)
     assert "variable 'V'" in str(info.value)
 
 
@@ -89,7 +90,7 @@ def test_import_resolution_with_units_and_components(tmp_path):
   <component name="env"><variable name="t" units="ms" public_interface="out"/></component>
   <connection><map_components component_1="env" component_2="decay"/><map_variables variable_1="t" variable_2="t"/></connection>
 </model>''')
-    ir = lift_model(tmp_path / "main.cellml")
+    ir = lift_file(tmp_path / "main.cellml")
     assert [s.qname for s in ir.states] == ["decay/x"] and ir.states[0].value == 2.0
 
 
@@ -124,7 +125,7 @@ def test_entity_declarations_are_refused(tmp_path, doctype):
                  '<model xmlns="http://www.cellml.org/cellml/1.0#" name="m"><component name="c">'
                  '<variable name="x" units="dimensionless" initial_value="1"/></component></model>')
     with pytest.raises(CellMLError, match="declares XML entities"):
-        lift_model(f)
+        lift_file(f)
 
 
 def test_libcellml_segfault_file_gives_our_error_when_strict():
@@ -132,6 +133,42 @@ def test_libcellml_segfault_file_gives_our_error_when_strict():
     uses CellML 1.0's celsius, which libcellml rejects (our error); repaired, it compiles."""
     path = devset_model("overgaard-2007")
     with pytest.raises(CellMLError) as info:
-        lift_model(path, strict=True)
+        lift_file(path, strict=True)
     assert path.name in str(info.value) and "celsius" in str(info.value)
-    assert lift_model(path).states
+    assert lift_file(path).states
+
+
+# -- the codegen stages as a chain (speed issue, item 2) -------------------------------------------------
+
+def test_the_stages_form_a_chain_and_each_reports_its_time(tmp_path):
+    """front_end(path) -> lift_model(analysed) -> passes -> printers: the lift takes the front end's output,
+    not a path, and every stage's seconds come back.  A valid model is validated once, inside libcellml's
+    analyser (it validates before analysing), so the front end has no separate validate stage; an invalid
+    one still gets the validator's issues with their lines."""
+    from myoforge.codegen import generate
+    from myoforge.codegen.frontend import front_end
+    from myoforge.codegen.lift import lift_model
+
+    analysed = front_end(SMALL)
+    assert set(analysed.timings) == {"parse", "analyse"} and all(v >= 0 for v in analysed.timings.values())
+    assert lift_model(analysed).n_states == lift_file(SMALL).n_states
+    with pytest.raises(TypeError, match="AnalysedModel"):
+        lift_model(SMALL)
+    t = generate(SMALL).timings
+    assert {"front end: parse", "front end: analyse", "lift", "build_jacobian", "cse", "print"} <= set(t)
+    bad = tmp_path / "bad.cellml"
+    bad.write_text(SMALL.read_text().replace('units="ms"', 'units="no_such_units"', 1))
+    with pytest.raises(CellMLError, match="not valid CellML") as err:
+        front_end(bad)
+    assert "no_such_units" in str(err.value) and f"{bad}:" in str(err.value)
+
+
+def test_compile_timings_name_the_build_stages(tmp_path):
+    env = {**os.environ, "MYOFORGE_CACHE_DIR": str(tmp_path / "cache")}
+    runs = [subprocess.run([sys.executable, "-m", "myoforge", "compile", str(SMALL), "--timings"],
+                           capture_output=True, text=True, timeout=600, env=env) for _ in range(2)]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr
+    cold, warm = runs[0].stderr, runs[1].stderr
+    for stage in ("generate, front end: analyse", "generate, lift", "build, compile", "build, verify import", "total"):
+        assert stage in cold, cold
+    assert warm.startswith("from the cache in") and "build, compile" in warm and "total" not in warm

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from myoforge.codegen import CellMLError, CodegenError, generate
-from myoforge.codegen.lift import lift_model
+from myoforge.codegen.pipeline import lift_file
 from conftest import compiled
 
 SMALL = Path(__file__).parent / "models" / "hh_small.cellml"
@@ -38,7 +38,7 @@ def test_malformed_mathml_names_element_line_and_component(tmp_path, case):
     f = tmp_path / "bad.cellml"
     f.write_text(text)
     with pytest.raises(CellMLError) as info:
-        lift_model(f)
+        lift_file(f)
     hit = [str(i) for i in info.value.issues if fragment in i.message]
     assert hit and f"{f}:{line}: component 'membrane'" in hit[0], [str(i) for i in info.value.issues]
 

@@ -6,7 +6,7 @@ import pytest
 
 from myoforge.codegen import CellMLError
 from myoforge.codegen.frontend import analyse_model
-from myoforge.codegen.lift import lift_model
+from myoforge.codegen.pipeline import lift_file
 from myoforge.codegen.repair import repair
 from conftest import compiled, devset_model
 
@@ -54,7 +54,7 @@ def test_each_repair_is_needed_applied_and_reported_with_line(tmp_path, kind):
     notes = [str(w) for w in a.warnings if f"repaired ({kind})" in str(w)]
     assert len(notes) == 1 and fragment in notes[0], [str(w) for w in a.warnings]
     assert re.search(rf"{re.escape(str(f))}:\d+:", notes[0])  # file and line
-    ir = lift_model(f)
+    ir = lift_file(f)
     assert [s.qname for s in ir.states] == ["c/x"]
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -179,9 +180,25 @@ def _cmd_compile(args):
     from myoforge.codegen import compile_model
 
     model, inputs, parameters, outputs, roles = _model_and_options(args)
+    t0 = time.perf_counter()
     mod = compile_model(model, inputs, parameters, outputs, strict=args.strict, missing_values=args.missing_values,
                         parameter_file=args.parameter_file, roles=roles)
+    took = time.perf_counter() - t0
     print(mod.__file__)
+    if args.timings:
+        from myoforge.codegen.build import build_timings
+
+        kept = build_timings(mod)
+        built = kept.get("build", {})
+        hit = took < 0.5 * built.get("compile", 0.0)
+        if hit:
+            print(f"from the cache in {took:.3f} s; the build that made this entry took:", file=sys.stderr)
+        for stage, seconds in kept.get("generate", {}).items():
+            print(f"generate, {stage}: {seconds:.3f} s", file=sys.stderr)
+        for stage, seconds in built.items():
+            print(f"build, {stage}: {seconds:.3f} s", file=sys.stderr)
+        if not hit:
+            print(f"total: {took:.3f} s", file=sys.stderr)
     return 0
 
 
@@ -484,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("compile", help="build the kernels into the cache and print the module path")
     s.add_argument("model")
     _roles(s)
+    s.add_argument("--timings", action="store_true", help="print the seconds of each stage of the build on stderr")
     s.set_defaults(func=_cmd_compile)
 
     s = sub.add_parser("simulate-cell", help="simulate one cell")
