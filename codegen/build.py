@@ -30,6 +30,7 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import json
+import logging
 import os
 import shutil
 import re
@@ -43,9 +44,16 @@ from pathlib import Path
 
 from .errors import CompileError
 
+log = logging.getLogger("myoforge.codegen")
+TIMINGS = "timings.json"  # in a cache entry: the seconds of each stage of the build that made it
+
 GENERATOR_VERSION = "0.3.1"  # 0.3.1: long kernels in parts, long LU plans as tables; 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
+# -mtune=generic: -march=native also tunes for the host, and on AMD Zen 3 (-mtune=znver3) gcc 12's RTL
+# combiner took 49 of 56 s on Shorten's batch LU factorisation (5 s with generic tuning); the kernels
+# run as fast either way (benchmarks/kernels.py on that host, within its noise).  The instruction set
+# stays the host's.
 DEFAULT_KERNEL_CFLAGS = (
-    "-O3", "-march=native", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd",
+    "-O3", "-march=native", "-mtune=generic", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd",
     "-DMYOFORGE_SIMD_MATH",
 )
 DEFAULT_WRAPPER_CFLAGS = ("-O1",)
@@ -405,11 +413,15 @@ def build_cached(key: str, module_name: str, write_sources) -> object:
 def _build_entry(root: Path, entry: Path, module_name: str, write_sources):
     tmp = Path(tempfile.mkdtemp(prefix=f"{entry.name}.tmp-", dir=root))
     try:
+        t0 = time.perf_counter()
         kernel_c, wrapper_pyx = write_sources(tmp)
+        t1 = time.perf_counter()
         so = compile_extension(tmp, module_name, kernel_c, wrapper_pyx)
         for f in tmp.glob("*.o"):
             f.unlink()
+        t2 = time.perf_counter()
         problem = verify_import(so, module_name)
+        _record_timings(tmp, {"generate": t1 - t0, "compile": t2 - t1, "verify import": time.perf_counter() - t2})
         if problem is not None:
             raise CompileError(f"the built kernel module does not import ({problem}); it was not installed in the "
                                "cache (unusual MYOFORGE_CFLAGS or CC?)", [sys.executable, "-c", "import", str(so)],
@@ -427,6 +439,30 @@ def _build_entry(root: Path, entry: Path, module_name: str, write_sources):
         raise
     for old in root.glob(f"{entry.name}.failed-*"):  # a success makes earlier failures of this key moot
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _record_timings(folder: Path, stages: dict) -> None:
+    """Log the build's stages and keep them in the entry (``myoforge compile --timings`` prints them).
+    ``write_sources`` may have left the generator's own stages there (under "generate")."""
+    path = folder / TIMINGS
+    try:
+        recorded = json.loads(path.read_text()) if path.exists() else {}
+    except (OSError, ValueError):
+        recorded = {}
+    recorded.update({"build": stages})
+    for stage, seconds in stages.items():
+        log.info("build %s: %.3f s", stage, seconds)
+    path.write_text(json.dumps(recorded, indent=1) + "\n")
+
+
+def build_timings(module) -> dict:
+    """The stage times of the build that made ``module``'s cache entry: ``{"generate": {stage: s},
+    "build": {"generate": s, "compile": s, "verify import": s}}`` (empty where none were kept)."""
+    path = Path(module.__file__).parent / TIMINGS
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 LITTER = (".failed-", ".stale-", ".bad-", ".tmp-")
