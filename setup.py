@@ -74,9 +74,13 @@ class BuildKernels(build_ext):
         mat_c = generate_material(os.path.join(gen_dir, "material"))
         mat_dir = os.path.dirname(mat_c)
         exts.append(Extension(
-            "myoforge.runtime._material", ["runtime/_material.pyx", mat_c],
+            "myoforge.runtime._material", ["runtime/_material.pyx"],
             include_dirs=[mat_dir], extra_compile_args=["-O2"],
         ))
+        # added after cythonize: Cython caches a .pyx file's distutils settings per process and merges the
+        # extra sources of a second call into them, and an editable install finalizes build_ext twice (two
+        # build folders), so the material law was linked twice and the optional _material silently dropped
+        after_cythonize = {"myoforge.runtime._material": [mat_c]}
         exts.append(Extension(
             "myoforge.runtime._batch", ["runtime/_batch.pyx", "runtime/batch_solver.c"],
             include_dirs=["runtime", abi_dir], extra_compile_args=["-O2"],
@@ -87,6 +91,7 @@ class BuildKernels(build_ext):
         exts = cythonize(exts, language_level=3, quiet=True, include_path=[abi_dir],
                          build_dir=os.path.join(gen_dir, "cython"))
         for ext in exts:
+            ext.sources += after_cythonize.get(ext.name, [])
             # cythonize drops ``optional``: the generated material kernel may fail to build (the mechanics then
             # uses its NumPy law); the kernels and integrators may not
             ext.optional = ext.name == "myoforge.runtime._material"

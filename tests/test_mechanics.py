@@ -403,3 +403,13 @@ def test_fibre_stress_beyond_rest_length_against_the_closed_form(backend):
     expected = 8.0 / 140.0 * 0.3 * 0.05 * (np.exp(6.6 * 0.2) - 1.0) + 0.5 * 0.3 * f_act
     assert out[3][0] == pytest.approx(lam, rel=1e-12)
     assert out[4][0] == pytest.approx(expected, rel=1e-10)
+
+
+def test_the_generated_material_kernel_is_built():
+    """The C material law is an optional extension (a failed build leaves the NumPy law), so its tests skip
+    without it; that hid an editable install that linked the law twice and dropped it.  On the platforms we
+    build for it must be there."""
+    from myoforge.runtime.mechanics import generated_kernel
+
+    assert generated_kernel() is not None, ("myoforge.runtime._material is missing: the install dropped the optional "
+                                            "extension; see the build log (pip install -v) for the reason")
