@@ -289,14 +289,19 @@ class FibreResult:
     def node(self, position_mm: float) -> int:
         return int(np.argmin(np.abs(self.x - position_mm)))
 
-    def conduction_velocity(self, x1: float | None = None, x2: float | None = None) -> float:
-        """CV [m/s = mm/ms] from the activation times at two positions (default: 1/4 and 3/4 of the way from the stimulus to the far end)."""
+    def cv_window(self) -> tuple[float, float]:
+        """The default CV positions [mm]: 1/4 and 3/4 of the way from the stimulus to the farther end (the
+        node positions).  A centre-stimulated fibre's window is half as far from the stimulus as an end-
+        stimulated one's, and the wave is still speeding up there (docs/fibre.md: CV by window)."""
         s = self.x[self.stimulus_node]
         far = self.x[-1] if self.x[-1] - s >= s - self.x[0] else self.x[0]
-        if x1 is None:
-            x1 = s + 0.25 * (far - s)
-        if x2 is None:
-            x2 = s + 0.75 * (far - s)
+        return (float(self.x[self.node(s + 0.25 * (far - s))]), float(self.x[self.node(s + 0.75 * (far - s))]))
+
+    def conduction_velocity(self, x1: float | None = None, x2: float | None = None) -> float:
+        """CV [m/s = mm/ms] from the activation times at two positions (default: :meth:`cv_window`)."""
+        w1, w2 = self.cv_window()
+        x1 = w1 if x1 is None else x1
+        x2 = w2 if x2 is None else x2
         i, j = self.node(x1), self.node(x2)
         dt = self.activation_time[j] - self.activation_time[i]
         if not np.isfinite(dt) or dt == 0:

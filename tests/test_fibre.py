@@ -369,3 +369,18 @@ def test_adaptive_steps_keep_the_murf_within_the_fixed_steps_accuracy():
     assert ad.stats["long_steps"] > 0 and ad.stats["block_reactions_deferred"] > 0
     with pytest.raises(ValueError, match="adaptive steps need Godunov"):
         Fibre(FAST, p, splitting="strang").run(2.0, adaptive=True)
+
+
+def test_a_centre_stimulated_cv_is_the_end_stimulated_cv_over_the_same_distances():
+    """The issue saw a centre-stimulated fibre report a CV 2.4 % below the end-stimulated one.  The default
+    window is 1/4 to 3/4 of the way to the far end, so a centre stimulus measures half as far from the
+    stimulus, where the wave (from cells not at rest) is still speeding up.  Over the same distances from
+    the stimulus the two agree; the report names the window."""
+    kw = dict(length=16.0, dx=0.125, dt=0.01, dt_record=0.5)
+    end = simulate_fibre("shorten_fast", 14.0, stimulus="end", **kw)
+    centre = simulate_fibre("shorten_fast", 10.0, stimulus="centre", **kw)
+    (a, b), s = centre.cv_window(), centre.x[centre.stimulus_node]
+    assert (a - s, b - s) == pytest.approx((2.0, 6.0)) and end.cv_window() == pytest.approx((4.0, 12.0))
+    same = end.conduction_velocity(a - s, b - s)
+    assert centre.conduction_velocity() == pytest.approx(same, rel=2e-3)
+    assert end.conduction_velocity() > 1.01 * same  # farther from the stimulus: faster

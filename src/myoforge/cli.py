@@ -371,8 +371,12 @@ def _cmd_simulate_fibre(args):
           f"at the stimulated node {result.peak_V[result.stimulus_node]:.1f} mV; activated nodes: "
           f"{int(np.isfinite(result.activation_time).sum())}/{len(result.x)}")
     try:
-        print(f"conduction velocity = {result.conduction_velocity():.4f} m/s (activation times at 1/4 and 3/4 of "
-              f"the way from the stimulus)")
+        x1, x2 = result.cv_window()
+        s = result.x[result.stimulus_node]
+        print(f"conduction velocity = {result.conduction_velocity(x1, x2):.4f} m/s (activation times at x = {x1:.2f} "
+              f"and {x2:.2f} mm, {abs(x1 - s):.2f}-{abs(x2 - s):.2f} mm from the stimulus: 1/4 and 3/4 of the way to "
+              "the far end; a wave from a cell not at rest speeds up as it travels, so a window nearer the "
+              "stimulus gives a lower value, see docs/fibre.md)")
     except ValueError as exc:
         print(f"conduction velocity: {exc}")
     print(f"time: {st['wall_seconds']:.2f} s wall (reaction {st['reaction']:.2f} s, diffusion {st['diffusion']:.2f} s, "
