@@ -557,12 +557,21 @@ def _role_table(analysed, resolved, meta, voi, states, params, inputs, constants
         if rt is not None:
             table["time"] = {"name": voi.qname, "given": voi.qname, "kind": "voi", "units": voi.units,
                              "runtime_units": rt, "factor": factor, "source": "the variable of integration"}
-    free = _state_free(assignments, states)
-    pools = {"voltage": [v.qname for v in states],
-             "stimulus": [v.qname for v in inputs] + [meta[s].qname for s, _ in assignments if s in free],
-             "capacitance": [v.qname for v in params] + [meta[s].qname for s in constants]}
+    pools = role_pools(states, inputs, params, constants, assignments, meta)
     missing = {role: candidates(analysed, role, pool)[:20] for role, pool in pools.items() if role not in table}
     return table, missing
+
+
+def role_pools(states, inputs, params, constants, assignments, meta) -> dict:
+    """The variables that may play each role the fibre needs, by the test :func:`_role_problem` applies: a
+    state for the voltage; an input, a constant or an algebraic variable whose definition reaches no state
+    for the stimulus; a parameter or a constant for the capacitance.  The IR's candidate lists and
+    ``myoforge info`` both come from here (units are filtered afterwards, by :func:`.roles.candidates`)."""
+    free = _state_free(assignments, states)
+    consts = [meta[s].qname for s in constants]
+    return {"voltage": [v.qname for v in states],
+            "stimulus": [v.qname for v in inputs] + [meta[s].qname for s, _ in assignments if s in free] + consts,
+            "capacitance": [v.qname for v in params] + consts}
 
 
 def _canonical(analysed: AnalysedModel, qname: str) -> sp.Symbol:

@@ -327,7 +327,7 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
 def describe(path, strict: bool = False, parameter_file=None, roles=None) -> dict:
     """What ``myoforge info`` prints: type, states, constants, candidate inputs, issues."""
     from .frontend import analyse_model
-    from .lift import _lift_equations
+    from .lift import _lift_equations, role_pools
 
     analysed = analyse_model(path, [], strict, load_parameter_file(parameter_file), str(parameter_file or ""))
     voi, states, constants, assignments, _, meta = _lift_equations(analysed)
@@ -335,7 +335,7 @@ def describe(path, strict: bool = False, parameter_file=None, roles=None) -> dic
     state_syms = {s.symbol for s in states}
     time_only = []
     amap = dict(assignments)
-    # an algebraic variable is a candidate input if its definition, followed back, touches t but no state
+    # a candidate input (to externalise, e.g. a stimulus): its definition, followed back, touches t but no state
     reach: dict = {}
     for sym, expr in assignments:
         fs = set(expr.free_symbols)
@@ -347,8 +347,7 @@ def describe(path, strict: bool = False, parameter_file=None, roles=None) -> dic
     from .roles import candidates, resolve
 
     found, notes = resolve(analysed, role_sources(roles, parameter_file), analysed.text)
-    pools = {"voltage": [s.qname for s in states], "stimulus": time_only + [meta[s].qname for s in constants],
-             "capacitance": [meta[s].qname for s in constants]}
+    pools = role_pools(states, (), (), constants, assignments, meta)  # the IR's own test (lift.role_pools)
     roles = {}
     for role in ("voltage", "stimulus", "capacitance", "crossbridge_a1", "crossbridge_a2"):
         if role in found:
