@@ -199,7 +199,10 @@ SPLIT_SCALAR = 2000  # statements of a scalar kernel above which it is split
 PART_SCALAR = 500
 SPLIT_BATCH = 600  # statements of a vectorised cell loop above which it is split
 PART_BATCH = 300
-SPLIT_LU = 2000  # lines of the straight-line LU factorisation or solve above which tables are used
+# lines of the straight-line LU factorisation or solve above which tables are used.  Shorten's 1300-line
+# plan: as tables it compiles in a fraction of the 5.2 s of the straight-line function, gives the same bits,
+# and ran faster in the fibre (a 20 ms fixed-step MURF, 2.37 -> 2.15 s CPU; AMD EPYC, gcc 12)
+SPLIT_LU = 500
 _INV, _SCALE, _UPDATE = 0, 1, 2  # LU plan operations
 
 
