@@ -39,7 +39,6 @@ class AnalysedModel:
     externals: list[str] = field(default_factory=list)
     warnings: list[Issue] = field(default_factory=list)
     text: str = ""                                  # the model file's text as parsed (after the repairs)
-    strict: bool = False
     timings: dict = field(default_factory=dict)     # seconds per front-end stage (parse, validate, analyse)
 
     @property
@@ -142,13 +141,11 @@ def apply_values(model, values: dict, file: str, source: str) -> list[Issue]:
 
 
 def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
-                values_source: str = "", text_out: list | None = None) -> tuple[libcellml.Model, list[Path], str, list[Issue]]:
-    """Parse (and flatten, if it imports) a CellML file, after the lenient repairs unless ``strict``
-    (``text_out``, a list, receives the text that was parsed)."""
+                values_source: str = "") -> tuple[libcellml.Model, list[Path], str, list[Issue], str]:
+    """Parse (and flatten, if it imports) a CellML file, after the lenient repairs unless ``strict``;
+    returns (model, files, CellML version, warnings, the text that was parsed)."""
     path = Path(path)
     text, notes = read_model_text(path, strict)
-    if text_out is not None:
-        text_out.append(text)
     root = _xml_root(path, text)
     version = CELLML_NAMESPACES.get(_namespace(root.tag))
     if version is None or not root.tag.endswith("}model"):
@@ -190,7 +187,7 @@ def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
             raise CellMLError(f"{path}: flattening the imported model failed", imp_issues)
     if values:
         notes += apply_values(model, values, str(path), values_source)
-    return model, [path.resolve()] + imported, version, notes + [i for i in issues if i.level == "warning"]
+    return model, [path.resolve()] + imported, version, notes + [i for i in issues if i.level == "warning"], text
 
 
 def find_variable(model: libcellml.Model, qname: str, file: str = "") -> libcellml.Variable:
@@ -431,8 +428,7 @@ def _analyse(model, externals, path):
 
 def _analyse_model(path, externals=(), strict=False, values=None, values_source="", stage=lambda name: None):
     stage("parse")
-    text_out: list = []
-    model, files, version, warnings = parse_model(path, strict, values, values_source, text_out)
+    model, files, version, warnings, text = parse_model(path, strict, values, values_source)
     path = Path(path)
     # libcellml's analyser validates the model itself first (as long as the validator alone) and, if the
     # validator finds any issue, returns INVALID with the validator's issues.  So a valid model is analysed
@@ -446,7 +442,7 @@ def _analyse_model(path, externals=(), strict=False, values=None, values_source=
         validator.validateModel(model)
         v_issues = _collect(validator, str(path))
         if any(i.level == "error" for i in v_issues):
-            v_issues = locate_issues(v_issues, text_out[0])
+            v_issues = locate_issues(v_issues, text)
         if not strict and any(i.level == "error" and "non-matching units" in i.message for i in v_issues):
             v_issues = _pass_unconverted(model, v_issues, validator, str(path))
         v_errors = [i for i in v_issues if i.level == "error"]
@@ -474,4 +470,4 @@ def _analyse_model(path, externals=(), strict=False, values=None, values_source=
             "myoforge generates kernels for ODE, ALGEBRAIC, DAE and NLA models"
         )
     warnings += [i for i in a_issues if i.level == "warning"]
-    return AnalysedModel(path, files, version, model, am, list(externals), warnings, text_out[0], bool(strict))
+    return AnalysedModel(path, files, version, model, am, list(externals), warnings, text)
