@@ -81,6 +81,10 @@ class BuildKernels(build_ext):
         # extra sources of a second call into them, and an editable install finalizes build_ext twice (two
         # build folders), so the material law was linked twice and the optional _material silently dropped
         after_cythonize = {"myoforge.runtime._material": [mat_c]}
+        # every kernel module's NumPy-facing functions, compiled once (codegen/printers/cython.py)
+        exts.append(Extension(
+            "myoforge.codegen._binding", ["codegen/_binding.pyx"], include_dirs=[abi_dir], extra_compile_args=["-O2"],
+        ))
         exts.append(Extension(
             "myoforge.runtime._batch", ["runtime/_batch.pyx", "runtime/batch_solver.c"],
             include_dirs=["runtime", abi_dir], extra_compile_args=["-O2"],

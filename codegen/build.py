@@ -47,7 +47,7 @@ from .errors import CompileError
 log = logging.getLogger("myoforge.codegen")
 TIMINGS = "timings.json"  # in a cache entry: the seconds of each stage of the build that made it
 
-GENERATOR_VERSION = "0.3.1"  # 0.3.1: long kernels in parts, long LU plans as tables; 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
+GENERATOR_VERSION = "0.4"  # 0.4: the NumPy-facing functions in the compiled-once binding (codegen/_binding.pyx); 0.3.1: long kernels in parts, long LU plans as tables; 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
 # -mtune=generic: -march=native also tunes for the host, and on AMD Zen 3 (-mtune=znver3) gcc 12's RTL
 # combiner took 49 of 56 s on Shorten's batch LU factorisation (5 s with generic tuning); the kernels
 # run as fast either way (benchmarks/kernels.py on that host, within its noise).  The instruction set
@@ -93,7 +93,7 @@ def generator_fingerprint() -> str:
     """Hash of the code generator's own source files and version."""
     h = hashlib.sha256(GENERATOR_VERSION.encode())
     root = Path(__file__).parent
-    for f in sorted(root.rglob("*.py")):
+    for f in sorted([*root.rglob("*.py"), *root.rglob("*.pyx")]):  # the .pyx: the binding every module imports
         h.update(f.relative_to(root).as_posix().encode())
         h.update(f.read_bytes())
     return h.hexdigest()
