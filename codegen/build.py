@@ -56,7 +56,7 @@ DEFAULT_KERNEL_CFLAGS = (
     "-O3", "-march=native", "-mtune=generic", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd",
     "-DMYOFORGE_SIMD_MATH",
 )
-DEFAULT_WRAPPER_CFLAGS = ("-O1",)
+DEFAULT_WRAPPER_CFLAGS = ("-O0",)  # the wrapper is module set-up only (codegen/_binding holds the functions)
 COMPILE_TIMEOUT = float(os.environ.get("MYOFORGE_COMPILE_TIMEOUT", "600"))  # seconds per translation unit
 LIBS = ("-lmvec", "-lm")
 

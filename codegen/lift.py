@@ -329,8 +329,8 @@ def _lift_equations(analysed: AnalysedModel):
     numeric = dict(constants)
     for sym, expr in assignments:
         if meta[sym].role == "algebraic" and expr.free_symbols <= set(numeric):
-            try:
-                numeric[sym] = float(expr.subs(numeric))
+            try:  # xreplace of its own symbols: one pass (subs with every constant took 11 s on Heijman 2011)
+                numeric[sym] = float(expr.xreplace({s: numeric[s] for s in expr.free_symbols}))
             except (TypeError, ValueError):
                 pass
     for k, var in enumerate(states):
