@@ -67,7 +67,9 @@ class BuildKernels(build_ext):
             exts.append(Extension(
                 name, sources,
                 include_dirs=[os.path.dirname(sources[0])],
-                extra_compile_args=list(codegen.build.kernel_cflags()),
+                # Python's own CFLAGS, which setuptools puts first, carry -fwrapv: with it gcc cannot treat the
+                # batch loops' y[j*n + c] as affine and leaves them scalar ("no vectype for stmt")
+                extra_compile_args=[*codegen.build.kernel_cflags(), "-fno-wrapv"],
                 libraries=["mvec", "m"],
             ))
         # the mechanics' constitutive law, derived with sympy and printed by our generator

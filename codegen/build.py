@@ -52,9 +52,12 @@ GENERATOR_VERSION = "0.4"  # 0.4: the NumPy-facing functions in the compiled-onc
 # combiner took 49 of 56 s on Shorten's batch LU factorisation (5 s with generic tuning); the kernels
 # run as fast either way (benchmarks/kernels.py on that host, within its noise).  The instruction set
 # stays the host's.
+# -fno-trapping-math: gcc does not if-convert a select whose operands could raise a floating-point exception
+# flag, and "control flow in loop" then kept every batch loop scalar (libm exp/expm1/log1p one cell at a
+# time).  Nothing in myoforge reads the exception flags; no value changes (contraction stays off).
 DEFAULT_KERNEL_CFLAGS = (
-    "-O3", "-march=native", "-mtune=generic", "-fno-math-errno", "-ffp-contract=off", "-fopenmp-simd",
-    "-DMYOFORGE_SIMD_MATH",
+    "-O3", "-march=native", "-mtune=generic", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off",
+    "-fopenmp-simd", "-DMYOFORGE_SIMD_MATH",
 )
 DEFAULT_WRAPPER_CFLAGS = ("-O0",)  # the wrapper is module set-up only (codegen/_binding holds the functions)
 COMPILE_TIMEOUT = float(os.environ.get("MYOFORGE_COMPILE_TIMEOUT", "600"))  # seconds per translation unit

@@ -57,9 +57,11 @@ def test_the_module_functions_check_their_arrays():
     U = np.zeros((m.N_INPUTS, 4))
     with pytest.raises(ValueError, match="u must have shape"):
         m.rhs_batch(0.0, Y, P, U[:, :3])
-    # and the checked call gives the point kernel's values, cell by cell
+    # and the checked call gives the point kernel's values, cell by cell (to round-off: the batch loop may
+    # use the vector libm, whose exp differs from the scalar one in the last bits)
     f = m.rhs_batch(0.0, Y, P, U)
-    assert np.array_equal(f[:, 2], m.rhs(0.0, y, m.default_parameters(), np.zeros(m.N_INPUTS)))
+    ref = m.rhs(0.0, y, m.default_parameters(), np.zeros(m.N_INPUTS))
+    assert np.allclose(f[:, 2], ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
 
 
 def test_a_module_from_an_older_build_is_refused_with_the_way_out():

@@ -77,17 +77,21 @@ static inline double *mf_scratch(size_t size)
 #pragma omp declare simd notinbranch
 static inline double mf_zexpm1(double z)
 {
-    if (fabs(z) < 1e-5) return 1.0 - 0.5*z + z*z/12.0;
-    return z/expm1(z);
+    /* both sides, then a select: a call or a division under a condition stops gcc vectorising a batch loop */
+    const double far = z/expm1(z);
+    const double near = 1.0 - 0.5*z + z*z/12.0;
+    return fabs(z) < 1e-5 ? near : far;
 }
 /* d/dz of z/(exp(z)-1), -1/2 at z = 0. */
 #pragma omp declare simd notinbranch
 static inline double mf_dzexpm1(double z)
 {
-    if (fabs(z) < 1e-3) return -0.5 + z/6.0 - z*z*z/180.0;
-    double s = z/expm1(z);
-    double q = z > 0.0 ? 1.0/(-expm1(-z)) : exp(z)/expm1(z);  /* exp(z)/(exp(z)-1) without overflow */
-    return s*(1.0/z - q);
+    const double em = expm1(z);
+    const double s = z/em;
+    const double q_pos = 1.0/(-expm1(-z)), q_neg = exp(z)/em;  /* exp(z)/(exp(z)-1) without overflow */
+    const double far = s*(1.0/z - (z > 0.0 ? q_pos : q_neg));
+    const double near = -0.5 + z/6.0 - z*z*z/180.0;
+    return fabs(z) < 1e-3 ? near : far;
 }
 #endif
 """
