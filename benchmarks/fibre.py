@@ -105,17 +105,19 @@ def work_precision(duration):
                   flush=True)
 
 
-def murf_trains(duration, heun_ms):
+def murf_trains(duration, heun_ms, repeat=1):
     """The MURFs a whole-muscle run uses (32 mm, centre-stimulated, 10 Hz slow and 40 Hz fast trains): fixed
     dt = 0.01 against adaptive multirate steps (Fibre.run(adaptive=True)) and explicit Heun at its stable
     sub-step, each against a fine fixed-step reference (dt = 0.005 ms).  Errors: max over nodes and 1-ms
     samples of |A - A_ref| / range(A_ref), for A_1 and A_2; CV relative.  Heun runs ``heun_ms`` ms only (its
-    CPU time is scaled to the full duration for the ratio; its error is over its own span)."""
+    CPU time is scaled to the full duration for the ratio; its error is over its own span).  ``repeat``: the fixed
+    and adaptive runs are repeated, alternating, and the least CPU time of each is reported."""
     from myoforge.runtime.fibre import Fibre, FibreParameters
 
     p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
     print()
-    print(f"MURF trains, 32 mm, 513 nodes, centre stimulus, {duration:g} ms; errors against fixed dt = 0.005 ms")
+    print(f"MURF trains, 32 mm, 513 nodes, centre stimulus, {duration:g} ms; errors against fixed dt = 0.005 ms"
+          + (f"; fixed and adaptive CPU: the least of {repeat} runs" if repeat > 1 else ""))
     print("| model, train | scheme | CPU s | x fixed | A_1 err % | A_2 err % | CV err % |")
     print("|---|---|---|---|---|---|---|")
     notes = []
@@ -132,6 +134,10 @@ def murf_trains(duration, heun_ms):
         ref, _ = go(dt=0.005)
         ref_short = None
         rows = [("fixed dt 0.01", *go()), ("adaptive", *go(adaptive=True))]
+        for _ in range(repeat - 1):  # the least CPU of ``repeat`` runs each, alternating (noisy hosts)
+            for i, kw in enumerate(({}, {"adaptive": True})):
+                r_again, cpu_again = go(**kw)
+                rows[i] = (rows[i][0], r_again, min(rows[i][2], cpu_again))
         for nsub in (30, 40, 60, 80, 120, 160):  # the fewest Heun sub-steps per 0.01 ms that stay stable
             try:
                 r_h, cpu_h = go(span=heun_ms, reaction="heun", reaction_substeps=nsub)
@@ -169,13 +175,15 @@ def main():
     ap.add_argument("--murf", action="store_true",
                     help="only the MURF trains (10 Hz slow, 40 Hz fast, 500 ms): fixed, adaptive and Heun")
     ap.add_argument("--murf-ms", type=float, default=500.0, help="length of the MURF trains (default 500)")
+    ap.add_argument("--murf-repeat", type=int, default=1,
+                    help="run fixed and adaptive this many times, alternating, and report the least CPU of each")
     ap.add_argument("--work-precision", action="store_true",
                     help="also: CV error against a dt-converged reference vs CPU time, for several splittings and dt")
     args = ap.parse_args()
     pinned = pin_one_core()
     if args.murf:
         print(f"{'pinned to one core' if pinned else 'not pinned'}")
-        murf_trains(args.murf_ms, heun_ms=min(args.murf_ms, 50.0))
+        murf_trains(args.murf_ms, heun_ms=min(args.murf_ms, 50.0), repeat=max(args.murf_repeat, 1))
         return
     duration = 8.0 if args.quick else 30.0
     nodes = 513
