@@ -125,35 +125,45 @@ cdef class Kernels:
         _check(p, self.n_parameters, "p")
         _check(u, self.n_inputs, "u")
 
-    def rhs(self, double t, y, p=None, u=None, out=None):
-        """dy/dt at time ``t``; writes into ``out`` if given."""
+    cdef object _point(self, mf_rhs_fn fn, double t, y, p, u, out, Py_ssize_t m):
+        """A point kernel (rhs, jac, outputs, dfdp: one C type) writing ``m`` values; ``p``, ``u`` None: defaults."""
         cdef const double[::1] yy = y
         cdef const double[::1] pp = self._p0 if p is None else p
         cdef const double[::1] uu = self._u0 if u is None else u
         self._point_args(yy, pp, uu)
         if out is None:
-            out = _np.empty(self.n_states)
+            out = _np.empty(m)
         cdef double[::1] o = out
-        _check(o, self.n_states, "out")
+        _check(o, m, "out")
+        if m == 0:
+            return out
         with nogil:
-            self._rhs(t, _ptr(yy), _ptr(pp), _ptr(uu), <double *>_ptr(o))
+            fn(t, _ptr(yy), _ptr(pp), _ptr(uu), &o[0])
         return out
+
+    cdef object _batch(self, mf_rhs_batch_fn fn, double t, y, p, u, out, Py_ssize_t m):
+        """A batch kernel (rhs, jac, dfdp of n cells: one C type) writing (``m``, n) values."""
+        cdef const double[:, ::1] yy = y
+        cdef const double[:, ::1] pp = p
+        cdef const double[:, ::1] uu = u
+        cdef int n = self._batch_shapes(yy, pp, uu)
+        if out is None:
+            out = _np.empty((m, n))
+        cdef double[:, ::1] o = out
+        _check_rows(o, m, n, "out")
+        if n == 0 or m == 0:
+            return out
+        with nogil:
+            fn(n, t, _ptr2(yy), _ptr2(pp), _ptr2(uu), &o[0, 0])
+        return out
+
+    def rhs(self, double t, y, p=None, u=None, out=None):
+        """dy/dt at time ``t``; writes into ``out`` if given."""
+        return self._point(self._rhs, t, y, p, u, out, self.n_states)
 
     def jacobian_values(self, double t, y, p=None, u=None, out=None):
         """The JAC_NNZ nonzero values of df/dy in CSR order (JAC_INDPTR, JAC_INDICES)."""
-        cdef const double[::1] yy = y
-        cdef const double[::1] pp = self._p0 if p is None else p
-        cdef const double[::1] uu = self._u0 if u is None else u
-        self._point_args(yy, pp, uu)
-        if out is None:
-            out = _np.empty(self.jac_nnz)
-        cdef double[::1] o = out
-        _check(o, self.jac_nnz, "out")
-        if self.jac_nnz == 0:
-            return out
-        with nogil:
-            self._jac(t, _ptr(yy), _ptr(pp), _ptr(uu), <double *>_ptr(o))
-        return out
+        return self._point(<mf_rhs_fn>self._jac, t, y, p, u, out, self.jac_nnz)
 
     def jacobian(self, double t, y, p=None, u=None, out=None):
         """df/dy as a dense (N_STATES, N_STATES) array; writes into ``out`` if given."""
@@ -174,19 +184,7 @@ cdef class Kernels:
 
     def outputs(self, double t, y, p=None, u=None, out=None):
         """The OUTPUT_NAMES variables at time ``t``."""
-        cdef const double[::1] yy = y
-        cdef const double[::1] pp = self._p0 if p is None else p
-        cdef const double[::1] uu = self._u0 if u is None else u
-        self._point_args(yy, pp, uu)
-        if out is None:
-            out = _np.empty(self.n_outputs)
-        cdef double[::1] o = out
-        _check(o, self.n_outputs, "out")
-        if self.n_outputs == 0:
-            return out
-        with nogil:
-            self._outputs(t, _ptr(yy), _ptr(pp), _ptr(uu), <double *>_ptr(o))
-        return out
+        return self._point(<mf_rhs_fn>self._outputs, t, y, p, u, out, self.n_outputs)
 
     def inputs_default(self, double t, p=None, out=None):
         """The model's own (built-in) values of the inputs at time ``t``, e.g. its stimulus."""
@@ -255,35 +253,11 @@ cdef class Kernels:
 
     def rhs_batch(self, double t, y, p, u, out=None):
         """dy/dt of n cells, structure-of-arrays: y[j, c] is state j of cell c."""
-        cdef const double[:, ::1] yy = y
-        cdef const double[:, ::1] pp = p
-        cdef const double[:, ::1] uu = u
-        cdef int n = self._batch_shapes(yy, pp, uu)
-        if out is None:
-            out = _np.empty((self.n_states, n))
-        cdef double[:, ::1] o = out
-        _check_rows(o, self.n_states, n, "out")
-        if n == 0:
-            return out
-        with nogil:
-            self._rhs_batch(n, t, _ptr2(yy), _ptr2(pp), _ptr2(uu), <double *>_ptr2(o))
-        return out
+        return self._batch(self._rhs_batch, t, y, p, u, out, self.n_states)
 
     def jacobian_batch(self, double t, y, p, u, out=None):
         """Jacobian values of n cells, shape (JAC_NNZ, n)."""
-        cdef const double[:, ::1] yy = y
-        cdef const double[:, ::1] pp = p
-        cdef const double[:, ::1] uu = u
-        cdef int n = self._batch_shapes(yy, pp, uu)
-        if out is None:
-            out = _np.empty((self.jac_nnz, n))
-        cdef double[:, ::1] o = out
-        _check_rows(o, self.jac_nnz, n, "out")
-        if n == 0 or self.jac_nnz == 0:
-            return out
-        with nogil:
-            self._jac_batch(n, t, _ptr2(yy), _ptr2(pp), _ptr2(uu), <double *>_ptr2(o))
-        return out
+        return self._batch(<mf_rhs_batch_fn>self._jac_batch, t, y, p, u, out, self.jac_nnz)
 
     def lu_factor_batch(self, gamma, jv, out=None):
         """LU factors of I - gamma[c]*J for n cells (``jv`` of shape (JAC_NNZ, n)); shape (LU_NNZ, n)."""
@@ -341,19 +315,7 @@ cdef class Kernels:
 
     def dfdp_values(self, double t, y, p=None, u=None, out=None):
         """The DFDP_NNZ nonzero values of d rate / d parameter in CSC order (DFDP_INDPTR, DFDP_INDICES)."""
-        cdef const double[::1] yy = y
-        cdef const double[::1] pp = self._p0 if p is None else p
-        cdef const double[::1] uu = self._u0 if u is None else u
-        self._point_args(yy, pp, uu)
-        if out is None:
-            out = _np.empty(self.dfdp_nnz)
-        cdef double[::1] o = out
-        _check(o, self.dfdp_nnz, "out")
-        if self.dfdp_nnz == 0:
-            return out
-        with nogil:
-            self._dfdp(t, _ptr(yy), _ptr(pp), _ptr(uu), &o[0])
-        return out
+        return self._point(<mf_rhs_fn>self._dfdp, t, y, p, u, out, self.dfdp_nnz)
 
     def dfdp(self, double t, y, p=None, u=None):
         """d rate / d parameter as a dense (N_STATES, N_PARAMETERS) array."""
@@ -366,19 +328,7 @@ cdef class Kernels:
 
     def dfdp_batch(self, double t, y, p, u, out=None):
         """df/dp values of n cells, shape (DFDP_NNZ, n)."""
-        cdef const double[:, ::1] yy = y
-        cdef const double[:, ::1] pp = p
-        cdef const double[:, ::1] uu = u
-        cdef int n = self._batch_shapes(yy, pp, uu)
-        if out is None:
-            out = _np.empty((self.dfdp_nnz, n))
-        cdef double[:, ::1] o = out
-        _check_rows(o, self.dfdp_nnz, n, "out")
-        if n == 0 or self.dfdp_nnz == 0:
-            return out
-        with nogil:
-            self._dfdp_batch(n, t, _ptr2(yy), _ptr2(pp), _ptr2(uu), &o[0, 0])
-        return out
+        return self._batch(<mf_rhs_batch_fn>self._dfdp_batch, t, y, p, u, out, self.dfdp_nnz)
 
     def output_derivatives(self, double t, y, p=None, u=None):
         """(d outputs / d states (N_OUTPUTS, N_STATES), d outputs / d parameters (N_OUTPUTS, N_PARAMETERS)),

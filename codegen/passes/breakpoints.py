@@ -82,28 +82,24 @@ def _classify(diff, t):
     return finite, periodic
 
 
-def _time_constant_map(ir, symbols=None):
-    """Assignments that depend on no state, input or time: substituted into conditions.  With ``symbols``,
-    only those and the assignments they depend on (the conditions' own symbols: inlining every assignment
-    took 8 s on a 145-state model)."""
+def _time_constant_map(ir, symbols):
+    """Assignments that depend on no state, input or time, among ``symbols`` and the assignments they depend
+    on (the conditions' own symbols: inlining every assignment took 8 s on a 145-state model)."""
     t = ir.voi.symbol
     varying = {t} | {v.symbol for v in ir.states} | {v.symbol for v in ir.inputs}
-    wanted = None
-    if symbols is not None:
-        defs = dict(ir.assignments)
-        wanted, todo = set(), [s for s in symbols if s in defs]
-        while todo:
-            sym = todo.pop()
-            if sym not in wanted:
-                wanted.add(sym)
-                todo.extend(s for s in defs[sym].free_symbols if s in defs)
+    defs = dict(ir.assignments)
+    wanted, todo = set(), [s for s in symbols if s in defs]
+    while todo:
+        sym = todo.pop()
+        if sym not in wanted:
+            wanted.add(sym)
+            todo.extend(s for s in defs[sym].free_symbols if s in defs)
     subs: dict = {}
     for sym, expr in ir.assignments:  # in dependency order: what an assignment uses comes before it
-        if wanted is not None and sym not in wanted:
-            continue
-        e = expr.xreplace(subs)
-        if not (e.free_symbols & varying):
-            subs[sym] = e
+        if sym in wanted:
+            e = expr.xreplace(subs)
+            if not (e.free_symbols & varying):
+                subs[sym] = e
     return subs
 
 
