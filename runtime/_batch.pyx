@@ -31,6 +31,10 @@ cdef extern from "batch_solver.h" nogil:
     int mf_implicit_advance(const mf_batch_kernel *k, const mf_implicit_opts *o, int n, double t0, double h, int nsub,
                             double *y, const double *p, const double *u, long *stats, double *t_fail, int *cell_fail,
                             mf_block_memory *memory)
+    int mf_implicit_advance_segments(const mf_batch_kernel *k, const mf_implicit_opts *o, int n, int nseg,
+                                     const int *start, const int *end, const double *t0, const double *h, int nsub,
+                                     double *y, const double *p, const double *u, long *stats, double *t_fail,
+                                     int *cell_fail, mf_block_memory *memory)
     int mf_heun_advance(const mf_batch_kernel *k, int block, int n, double t0, double h, int nsub,
                         double *y, const double *p, const double *u, long *stats, double *t_fail, int *cell_fail)
 
@@ -101,53 +105,95 @@ cdef class BatchStepper:
     def stats(self):
         return {name: int(self.stats[i]) for i, name in enumerate(STAT_NAMES)}
 
+    cdef mf_block_memory *_memory(self, int n) except? NULL:
+        """The per-block memory for a layout of n cells (made anew when n changes), or NULL if none is kept."""
+        cdef int cap = self.o.block if 0 < self.o.block < n else n
+        cdef int nblocks = (n + cap - 1) // cap
+        cdef double[::1] lus, fs
+        cdef char[::1] raw
+        cdef mf_block_memory *mem
+        cdef int ib, c0
+        if not (self.o.method and self.o.max_jac_age > 0):
+            return NULL
+        if self._mem_n != n:
+            self._lu_store = np.zeros(max(self.k.lunnz, 1) * n)
+            self._f_store = np.zeros(self.k.ns * n)
+            fs = self._f_store
+            self._mem_store = np.zeros(nblocks * sizeof(mf_block_memory), dtype=np.int8)
+            lus = self._lu_store
+            raw = self._mem_store
+            mem = <mf_block_memory *>&raw[0]
+            for ib in range(nblocks):
+                c0 = ib * cap
+                mem[ib].lu = &lus[c0 * self.k.lunnz]
+                mem[ib].fprev = &fs[c0 * self.k.ns]
+                mem[ib].gh = 0.0
+                mem[ib].age = 0
+                mem[ib].faccon = 1.0
+            self._mem_n = n
+        raw = self._mem_store
+        return <mf_block_memory *>&raw[0]
+
+    cdef int _check(self, double[:, ::1] y, const double[:, ::1] p, const double[:, ::1] u) except -1:
+        cdef int n = y.shape[1]
+        if y.shape[0] != self.k.ns:
+            raise ValueError(f"y must have shape ({self.k.ns}, n)")
+        if (self.k.np and (p.shape[0] != self.k.np or p.shape[1] != n)) or (self.k.ni and (u.shape[0] != self.k.ni or u.shape[1] != n)):
+            raise ValueError("p and u must have shapes (N_PARAMETERS, n) and (N_INPUTS, n)")
+        return 0
+
     def advance(self, double t0, double h, double[:, ::1] y, const double[:, ::1] p, const double[:, ::1] u,
                 int nsub=1):
         """Advance y (N_STATES, n) over [t0, t0 + h] in nsub steps; inputs u (N_INPUTS, n) held constant.
 
         Returns None, or (t_fail, cell) where the step could not be completed."""
         cdef int n = y.shape[1]
-        if y.shape[0] != self.k.ns:
-            raise ValueError(f"y must have shape ({self.k.ns}, n)")
-        if (self.k.np and (p.shape[0] != self.k.np or p.shape[1] != n)) or (self.k.ni and (u.shape[0] != self.k.ni or u.shape[1] != n)):
-            raise ValueError("p and u must have shapes (N_PARAMETERS, n) and (N_INPUTS, n)")
+        self._check(y, p, u)
         if n == 0:
             return None
         cdef double t_fail = t0
         cdef int cell = -1, rc
         cdef const double *pp = &p[0, 0] if self.k.np else NULL
         cdef const double *uu = &u[0, 0] if self.k.ni else NULL
-        cdef int cap = self.o.block if 0 < self.o.block < n else n
-        cdef int nblocks = (n + cap - 1) // cap
-        cdef mf_block_memory *mem = NULL
-        cdef double[::1] lus, fs
-        cdef char[::1] raw
-        cdef int ib, c0, nb
-        if self.o.method and self.o.max_jac_age > 0:
-            if self._mem_n != n:
-                self._lu_store = np.zeros(max(self.k.lunnz, 1) * n)
-                self._f_store = np.zeros(self.k.ns * n)
-                fs = self._f_store
-                self._mem_store = np.zeros(nblocks * sizeof(mf_block_memory), dtype=np.int8)
-                lus = self._lu_store
-                raw = self._mem_store
-                mem = <mf_block_memory *>&raw[0]
-                for ib in range(nblocks):
-                    c0 = ib * cap
-                    mem[ib].lu = &lus[c0 * self.k.lunnz]
-                    mem[ib].fprev = &fs[c0 * self.k.ns]
-                    mem[ib].gh = 0.0
-                    mem[ib].age = 0
-                    mem[ib].faccon = 1.0
-                self._mem_n = n
-            raw = self._mem_store
-            mem = <mf_block_memory *>&raw[0]
+        cdef mf_block_memory *mem = self._memory(n)
         with nogil:
             if self.o.method:
                 rc = mf_implicit_advance(&self.k, &self.o, n, t0, h, nsub, &y[0, 0], pp, uu, self.stats, &t_fail, &cell,
                                          mem)
             else:
                 rc = mf_heun_advance(&self.k, self.o.block, n, t0, h, nsub, &y[0, 0], pp, uu, self.stats, &t_fail, &cell)
+        if rc != 0:
+            return (t_fail, cell)
+        return None
+
+    def advance_segments(self, const int[::1] start, const int[::1] end, const double[::1] t0, const double[::1] h,
+                         double[:, ::1] y, const double[:, ::1] p, const double[:, ::1] u, int nsub=1):
+        """Advance the cells [start[i], end[i]) of y (N_STATES, n) over [t0[i], t0[i] + h[i]], in place, for every
+        segment with h[i] > 0 (implicit methods only).  Each start must be a multiple of the block size; each block
+        of cells keeps its Jacobian and LU between calls as with :meth:`advance` on the same n.
+
+        Returns None, or (t_fail, cell) where a step could not be completed (cell: a column of y)."""
+        cdef int n = y.shape[1], nseg = start.shape[0], i
+        cdef int cap = self.o.block if 0 < self.o.block < n else n
+        self._check(y, p, u)
+        if not self.o.method:
+            raise ValueError("advance_segments needs an implicit method")
+        if end.shape[0] != nseg or t0.shape[0] != nseg or h.shape[0] != nseg:
+            raise ValueError("start, end, t0 and h must have one entry per segment")
+        for i in range(nseg):
+            if not (0 <= start[i] <= end[i] <= n) or start[i] % cap:
+                raise ValueError(f"segment {i}: [{start[i]}, {end[i]}) is not within [0, {n}) from a multiple of the "
+                                 f"block size {cap}")
+        if n == 0 or nseg == 0:
+            return None
+        cdef double t_fail = t0[0]
+        cdef int cell = -1, rc
+        cdef const double *pp = &p[0, 0] if self.k.np else NULL
+        cdef const double *uu = &u[0, 0] if self.k.ni else NULL
+        cdef mf_block_memory *mem = self._memory(n)
+        with nogil:
+            rc = mf_implicit_advance_segments(&self.k, &self.o, n, nseg, &start[0], &end[0], &t0[0], &h[0], nsub,
+                                              &y[0, 0], pp, uu, self.stats, &t_fail, &cell, mem)
         if rc != 0:
             return (t_fail, cell)
         return None

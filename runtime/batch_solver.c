@@ -214,31 +214,64 @@ static int advance(const mf_batch_kernel *k, const mf_implicit_opts *o, mf_block
     return rc;
 }
 
+/* Cells [c0, c1) of the full arrays, in blocks of cap from c0 (memory index (c0 + i cap)/cap), over
+ * [t0, t0 + h] in nsub steps.  0 or -1 (with *t_fail, *cell_fail). */
+static int advance_range(const mf_batch_kernel *k, const mf_implicit_opts *o, mf_block *b, int cap, int n, int c0,
+                         int c1, double t0, double h, int nsub, double *y, const double *p, const double *u,
+                         long *stats, double *t_fail, int *cell_fail, mf_block_memory *memory)
+{
+    const double hs = h / nsub;
+    int rc = 0;
+    for (int cb = c0; cb < c1 && rc == 0; cb += cap) {
+        mf_block_memory scratch = {NULL, NULL, 0.0, 0, 1.0};
+        mf_block_memory *mem = memory ? &memory[cb / cap] : &scratch;
+        b->nb = (c1 - cb < cap) ? c1 - cb : cap;
+        gather(b->y0, y, k->ns, n, cb, b->nb);
+        if (k->np) gather(b->p, p, k->np, n, cb, b->nb);
+        if (k->ni) gather(b->u, u, k->ni, n, cb, b->nb);
+        for (int s = 0; s < nsub && rc == 0; ++s) {
+            int bad = 0;
+            rc = advance(k, o, b, mem, t0 + s * hs, hs, 0, stats, t_fail, &bad);
+            if (rc < 0) *cell_fail = cb + bad;
+        }
+        scatter(y, b->y0, k->ns, n, cb, b->nb);
+    }
+    return rc;
+}
+
+static int cap_of(const mf_implicit_opts *o, int n) { return o->block > 0 && o->block < n ? o->block : n; }
+
 int mf_implicit_advance(const mf_batch_kernel *k, const mf_implicit_opts *o, int n, double t0, double h, int nsub,
                         double *y, const double *p, const double *u, long *stats, double *t_fail, int *cell_fail,
                         mf_block_memory *memory)
 {
     if (n == 0) return 0;
     if (!(k->rhs && k->jac && k->factor && k->solve && k->ns > 0) || n < 0 || nsub <= 0) return -1;
-    const int cap = o->block > 0 && o->block < n ? o->block : n;
+    const int cap = cap_of(o, n);
     mf_block b;
     if (block_alloc(&b, k, cap) < 0) return -1;
-    const double hs = h / nsub;
+    int rc = advance_range(k, o, &b, cap, n, 0, n, t0, h, nsub, y, p, u, stats, t_fail, cell_fail, memory);
+    free(b.y0);
+    return rc;
+}
+
+int mf_implicit_advance_segments(const mf_batch_kernel *k, const mf_implicit_opts *o, int n, int nseg,
+                                 const int *start, const int *end, const double *t0, const double *h, int nsub,
+                                 double *y, const double *p, const double *u, long *stats, double *t_fail,
+                                 int *cell_fail, mf_block_memory *memory)
+{
+    if (n == 0 || nseg == 0) return 0;
+    if (!(k->rhs && k->jac && k->factor && k->solve && k->ns > 0) || n < 0 || nsub <= 0) return -1;
+    const int cap = cap_of(o, n);
+    for (int i = 0; i < nseg; ++i)
+        if (start[i] < 0 || end[i] > n || start[i] > end[i] || start[i] % cap) return -1;
+    mf_block b;
+    if (block_alloc(&b, k, cap) < 0) return -1;
     int rc = 0;
-    for (int c0 = 0, ib = 0; c0 < n && rc == 0; c0 += cap, ++ib) {
-        mf_block_memory scratch = {NULL, NULL, 0.0, 0, 1.0};
-        mf_block_memory *mem = memory ? &memory[ib] : &scratch;
-        b.nb = (n - c0 < cap) ? n - c0 : cap;
-        gather(b.y0, y, k->ns, n, c0, b.nb);
-        if (k->np) gather(b.p, p, k->np, n, c0, b.nb);
-        if (k->ni) gather(b.u, u, k->ni, n, c0, b.nb);
-        for (int s = 0; s < nsub && rc == 0; ++s) {
-            int bad = 0;
-            rc = advance(k, o, &b, mem, t0 + s * hs, hs, 0, stats, t_fail, &bad);
-            if (rc < 0) *cell_fail = c0 + bad;
-        }
-        scatter(y, b.y0, k->ns, n, c0, b.nb);
-    }
+    for (int i = 0; i < nseg && rc == 0; ++i)
+        if (h[i] > 0.0)
+            rc = advance_range(k, o, &b, cap, n, start[i], end[i], t0[i], h[i], nsub, y, p, u, stats, t_fail,
+                               cell_fail, memory);
     free(b.y0);
     return rc;
 }

@@ -60,6 +60,15 @@ int mf_implicit_advance(const mf_batch_kernel *k, const mf_implicit_opts *o, int
                         double *y, const double *p, const double *u, long *stats, double *t_fail, int *cell_fail,
                         mf_block_memory *memory);
 
+/* The same on segments of the full arrays: cells [start[i], end[i]) advance over [t0[i], t0[i] + h[i]]
+ * (segments with h[i] <= 0 are skipped; each start a multiple of the block size, so that each block of
+ * cells keeps its own ``memory`` entry whatever the segments).  Returns 0, or -1 (bad segments, or a
+ * failed step with *t_fail, *cell_fail as above). */
+int mf_implicit_advance_segments(const mf_batch_kernel *k, const mf_implicit_opts *o, int n, int nseg,
+                                 const int *start, const int *end, const double *t0, const double *h, int nsub,
+                                 double *y, const double *p, const double *u, long *stats, double *t_fail,
+                                 int *cell_fail, mf_block_memory *memory);
+
 /* Explicit Heun (trapezoidal predictor-corrector) on the same layout; returns
  * -1 if the result is not finite. */
 int mf_heun_advance(const mf_batch_kernel *k, int block, int n, double t0, double h, int nsub,

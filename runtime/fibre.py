@@ -486,13 +486,13 @@ class Fibre:
             t_fail, cell = fail
             raise self._node_failure(t_fail, cell, Y, P, U, "try a smaller dt or more reaction_substeps")
 
-    def _node_failure(self, t_model, cell, Y, P, U, advice, offset=0):
+    def _node_failure(self, t_model, cell, Y, P, U, advice):
         """The IntegrationError of a failed batch step at column ``cell`` of (Y, P, U), naming the node, the
         state that went wrong and the intermediate behind it (the model re-evaluated at the node's state)."""
         from .cell import culprit
 
         t_ms = t_model * self.roles.time_factor
-        node = offset + cell
+        node = cell
         where = f"node {node} (x = {self.x[node]:.4g} mm)" if 0 <= node < self.n else f"node {node}"
         if not 0 <= cell < Y.shape[1]:
             return IntegrationError(f"{self.kernel.name}: the {self.reaction} reaction step failed at t = "
@@ -581,10 +581,13 @@ class Fibre:
             levels = [1]
         max_mult = levels[-1]
 
+        level_arr = np.array(levels, dtype=np.int64)
+
         def grow(m, at):
-            """The next longer step after ``m`` that starts aligned at tick ``at``."""
-            bigger = [d for d in levels if d <= (levels[min(levels.index(m) + 1, len(levels) - 1)]) and at % d == 0]
-            return bigger[-1] if bigger else 1
+            """The next longer step after ``m`` (steps in dt, from ``levels``; an array or a number) that starts
+            aligned at tick ``at``: the longest level up to the one after ``m`` that divides ``at``."""
+            aligned_upto = np.maximum.accumulate(np.where(at % level_arr == 0, level_arr, 1))
+            return aligned_upto[np.minimum(np.searchsorted(level_arr, m) + 1, len(levels) - 1)]
         # tick (multiple of dt) of each pulse start: steps from ``lead`` before it are dt again
         pulse_ticks = np.floor((firing - lead) / dt + 1e-9).astype(np.int64) if adaptive else np.zeros(0, np.int64)
         ns, n = k.n_states, self.n
@@ -598,35 +601,31 @@ class Fibre:
         I_s = self._stim_scale * UA_PER_CM2_PER_UA_PER_MM2 * pr.stimulus_current / pr.Am
         fV, ft = self.roles.voltage_factor, self.roles.time_factor  # model -> mV, ms
         stepper = self._make_stepper()
-        if adaptive:  # one stepper per block of nodes, so that each block keeps its own Jacobian
+        if adaptive:  # blocks of nodes, each with its own reaction step (and, in the stepper, its own Jacobian)
             B = self._block * 2
             bounds = [(a, min(a + B, n)) for a in range(0, n, B)]
-            steppers = [self._make_stepper() for _ in bounds]
-            P_blocks = [np.ascontiguousarray(P[:, a:b]) for a, b in bounds]
-            pend_t0 = np.zeros(len(bounds))   # start of each block's reaction not yet done
+            seg_start = np.array([a for a, _ in bounds], dtype=np.intc)
+            seg_end = np.array([b for _, b in bounds], dtype=np.intc)
+            pend = np.zeros(len(bounds), dtype=np.int64)  # tick at which each block's pending reaction starts
             level = np.ones(len(bounds), dtype=np.int64)  # this block's reaction step, in dt
             cap = np.ones(len(bounds), dtype=np.int64)  # the longest step its nodes' dV/dt allows now
-            active = np.ones(len(bounds), dtype=bool)  # the stimulated block around a pulse
             stim_block = next(i for i, (a, b) in enumerate(bounds) if a <= self.stim_node < b)
-            starts = np.array([a for a, _ in bounds])
-            level_arr = np.array(levels, dtype=np.int64)
+            starts = seg_start.astype(np.int64)
             lazy = [0, 0]  # block reactions done, block reactions deferred
 
-            def react_block(i, t_to):
-                """Block i's reaction from its pending start to ``t_to`` (ms)."""
-                a, b = bounds[i]
-                h_b = t_to - pend_t0[i]
-                if h_b <= 1e-12:
+            def react_blocks(due, to):
+                """The reactions of the blocks ``due`` (indices) from their pending starts to tick ``to``, one call.
+                Step lengths are whole ticks times dt, so that equal steps are equal to the bit and a block keeps
+                its Jacobian and LU from one to the next."""
+                due = due[pend[due] < to]
+                if not len(due):
                     return
-                Yb = np.ascontiguousarray(Y[:, a:b])
-                Ub = np.ascontiguousarray(U[:, a:b])
-                fail = steppers[i].advance(pend_t0[i] / ft, h_b / ft, Yb, P_blocks[i], Ub, nsub=self.reaction_substeps)
+                fail = stepper.advance_segments(seg_start[due], seg_end[due], pend[due] * (dt / ft),
+                                                (to - pend[due]) * (dt / ft), Y, P, U, nsub=self.reaction_substeps)
                 if fail is not None:
-                    raise self._node_failure(fail[0], fail[1], Yb, P_blocks[i], Ub, "try a smaller dt or dt_max",
-                                             offset=a)
-                Y[:, a:b] = Yb
-                pend_t0[i] = t_to
-                lazy[0] += 1
+                    raise self._node_failure(fail[0], fail[1], Y, P, U, "try a smaller dt or dt_max")
+                pend[due] = to
+                lazy[0] += len(due)
 
         V = fV * Y[self.iv]
         phi = self.extracellular_solve(V)
@@ -688,11 +687,11 @@ class Fibre:
                     cap[stim_block] = level[stim_block] = 1
                 flush = mult > 1 or end % every_murf == 0 or end == n_steps
                 due = np.ones(len(bounds), bool) if flush else \
-                    (end % level == 0) | (end - np.rint(pend_t0 / dt) > cap)
+                    (end % level == 0) | (end - pend > cap)
                 lazy[1] += len(bounds) - int(due.sum())
-                for i in np.flatnonzero(due):
-                    react_block(i, end * dt)
-                    level[i] = min(grow(int(level[i]), end), int(cap[i])) if cap[i] > 1 else 1
+                due = np.flatnonzero(due)
+                react_blocks(due, end)
+                level[due] = np.where(cap[due] > 1, np.minimum(grow(level[due], end), cap[due]), 1)
             elif not strang:
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
                 self._react(stepper, t / ft, h / ft, Y, P, U)
@@ -741,7 +740,7 @@ class Fibre:
             if adaptive:  # each block's longest step from its fastest node; the diffusion's from the fastest
                 fastest = np.maximum(np.maximum.reduceat(np.abs(rate), starts), 1e-300)
                 cap = level_arr[np.maximum(np.searchsorted(level_arr, dv_max / (dt * fastest), side="right") - 1, 0)]
-                mult = grow(mult, end) if cap.min() >= max_mult else 1
+                mult = int(grow(mult, end)) if cap.min() >= max_mult else 1
             tick = end
             step += 1
             end_step = end
@@ -787,10 +786,7 @@ class Fibre:
         stats["long_steps"] = n_long
         if adaptive:
             stats["block_reactions"], stats["block_reactions_deferred"] = lazy
-            for st_ in steppers:
-                for key, v in st_.stats.items():
-                    stats[f"reaction_{key}"] = stats.get(f"reaction_{key}", 0) + v
-        elif stepper is not None:
+        if stepper is not None:
             stats.update({f"reaction_{key}": v for key, v in stepper.stats.items()})
         settings = {"dt": dt, "splitting": self.splitting, "theta": self.theta, "coupling": self.coupling,
                     "reaction": self.reaction, "reaction_substeps": self.reaction_substeps,

@@ -187,6 +187,44 @@ def test_fibre_cv_with_the_batch_step_matches_per_node_lsoda():
     assert np.max(np.abs(a.activation_time - b.activation_time)) < 0.01  # ms
 
 
+def test_segments_advance_as_separate_calls_and_keep_their_jacobians(ap_states):
+    """advance_segments on the full arrays: each segment's cells end where a stepper of their own, called on
+    them alone with the same t0 and h, puts them (to the bit: the same blocks, the same operations); a segment
+    with h = 0 is left alone; steps of one length reuse the Jacobian; bad segments raise."""
+    from myoforge.runtime._batch import BatchStepper
+
+    k, Y, t, u = ap_states
+    mod = k.module
+    Y = np.ascontiguousarray(Y[:, :64])
+    n = Y.shape[1]
+    P = np.ascontiguousarray(np.repeat(k.parameters()[:, None], n, 1))
+    U = np.ascontiguousarray(u[None, :n])
+    atol = 1e-6 * np.maximum(np.abs(k.initial_state()), 1e-6)
+    start, end = np.array([0, 16, 48], np.intc), np.array([16, 48, 64], np.intc)
+    t0, h = np.array([0.0, 0.1, 0.2]), np.array([0.01, 0.04, 0.0])
+    whole = BatchStepper(mod, "sdirk2", block=16, rtol=1e-6, atol=atol)
+    Z = Y.copy()
+    for _ in range(3):
+        assert whole.advance_segments(start, end, t0, h, Z, P, U) is None
+    for a, b, t_a, h_a in zip(start, end, t0, h):
+        own = BatchStepper(mod, "sdirk2", block=16, rtol=1e-6, atol=atol)
+        part = np.ascontiguousarray(Y[:, a:b])
+        for _ in range(3):
+            if h_a > 0:
+                assert own.advance(t_a, h_a, part, np.ascontiguousarray(P[:, a:b]), np.ascontiguousarray(U[:, a:b])) is None
+        assert np.array_equal(Z[:, a:b], part)
+    assert np.array_equal(Z[:, 48:], Y[:, 48:]) and not np.array_equal(Z[:, :48], Y[:, :48])
+    # three equal steps of each segment: one Jacobian per block of 16 cells (max_jac_age 5), not one per step
+    assert whole.stats["jacobian_cells"] == 48 and whole.stats["steps"] == 9
+    for bad in ([8], [70]):
+        with pytest.raises(ValueError, match="segment 0"):
+            whole.advance_segments(np.array(bad, np.intc), np.array([64], np.intc), t0[:1], h[:1], Z, P, U)
+    with pytest.raises(ValueError, match="one entry per segment"):
+        whole.advance_segments(start, end[:2], t0, h, Z, P, U)
+    with pytest.raises(ValueError, match="implicit"):
+        BatchStepper(mod, "heun").advance_segments(start, end, t0, h, Z, P, U)
+
+
 def test_heun_reference_path_agrees_with_the_implicit_step():
     """The explicit reference (Heun at dt/40) and SDIRK2 give the same fibre CV at the same splitting."""
     opts = dict(length=4.0, dx=0.25, dt=0.01, dt_record=0.5)
@@ -367,6 +405,9 @@ def test_adaptive_steps_keep_the_murf_within_the_fixed_steps_accuracy():
     assert np.isfinite(ad.activation_time).all()
     assert ad.stats["reaction_rhs_cells"] < 0.5 * fixed.stats["reaction_rhs_cells"]
     assert ad.stats["long_steps"] > 0 and ad.stats["block_reactions_deferred"] > 0
+    # step lengths are whole ticks, so equal steps keep the block's Jacobian (up to max_jac_age = 5 steps); with
+    # lengths that differ by round-off, nearly every block step made a new one
+    assert ad.stats["reaction_jacobian_cells"] < 0.4 * ad.stats["reaction_steps"] * 16
     with pytest.raises(ValueError, match="adaptive steps need Godunov"):
         Fibre(FAST, p, splitting="strang").run(2.0, adaptive=True)
 
