@@ -91,6 +91,9 @@ class BuildKernels(build_ext):
             "myoforge.runtime._batch", ["runtime/_batch.pyx", "runtime/batch_solver.c"],
             include_dirs=["runtime", abi_dir], extra_compile_args=["-O2"],
         ))
+        exts.append(Extension(
+            "myoforge.runtime._fibre_step", ["runtime/_fibre_step.pyx"], extra_compile_args=["-O2"],
+        ))
         cvode = cvode_extension(abi_dir)
         if cvode is not None:
             exts.append(cvode)

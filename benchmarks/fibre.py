@@ -214,13 +214,14 @@ def main():
     rows.append(("(a) per-node LSODA (SciPy)", r_lsoda, cv_lsoda))
 
     print()
-    print("| path | wall s | CPU s | us per node per ms | reaction s | diffusion s | phi_e s | CV m/s |")
-    print("|---|---|---|---|---|---|---|---|")
+    # the compiled step (LAPACK factors) does the diffusion and the phi_e solve in one call: their time is one column
+    print("| path | wall s | CPU s | us per node per ms | reaction s | diffusion + phi_e s | CV m/s |")
+    print("|---|---|---|---|---|---|---|")
     for name, r, cv in rows:
         s = r.stats
         per = s["cpu_seconds"] / nodes / duration * 1e6
         print(f"| {name} | {s['wall_seconds']:.2f} | {s['cpu_seconds']:.2f} | {per:.2f} | {s['reaction']:.2f} | "
-              f"{s['diffusion']:.3f} | {s['extracellular']:.3f} | {cv:.4f} |")
+              f"{s['diffusion'] + s['extracellular']:.3f} | {cv:.4f} |")
     base = r_imp.stats["cpu_seconds"]
     print()
     print(f"speed-up of the implicit batch path: {r_lsoda.stats['cpu_seconds'] / base:.1f}x against (a) per-node LSODA, "

@@ -55,6 +55,7 @@ are the models' 1 and 0.58 uF/cm^2.
 """
 from __future__ import annotations
 
+import bisect
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -439,23 +440,36 @@ class Fibre:
         self._Lr = _SPDTridiagonal(ld[1:].copy(), le[1:].copy(), self.solver)
         w = tridiag_matvec(*self.M0, np.ones(self.n))  # int phi_M: the mean is w . phi / length
         self._mean_weights = w / w.sum()
+        # the same two solves in one compiled call per step (LAPACK factors only); the NumPy code is the reference
+        self._linalg = None
+        if self.solver == "lapack" and self.n >= 3:
+            from ._fibre_step import FibreLinearAlgebra
+
+            self._linalg = FibreLinearAlgebra(self.M, self.K_diff, self.K, (self._Lr.df, self._Lr.ef),
+                                              self._mean_weights)
+
+    def _diffusion_matrix(self, implicit_euler: bool = False, multiple: int = 1):
+        """(theta, step, factorised M + theta step K_diff) of a diffusion step (see :meth:`diffusion_step`)."""
+        th, dt = (1.0 if implicit_euler or multiple > 1 else self.theta), self.dt * multiple
+        if multiple > 1:
+            A = self._A_long.get(multiple)
+            if A is None:
+                (md, me), (kd, ke) = self.M, self.K_diff
+                A = self._A_long[multiple] = _SPDTridiagonal(md + dt * kd, me + dt * ke, self.solver)
+            return th, dt, A
+        return th, dt, (self._A_ie if th == 1.0 else self._A)
 
     def diffusion_step(self, V_hat, phi_e, implicit_euler: bool = False, multiple: int = 1):
         """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n (``implicit_euler``: theta = 1 for this step;
         ``multiple``: a step of ``multiple`` dt, implicit Euler, for the adaptive run)."""
-        th, dt = (1.0 if implicit_euler or multiple > 1 else self.theta), self.dt * multiple
+        th, dt, A = self._diffusion_matrix(implicit_euler, multiple)
         (md, me), (kd, ke) = self.M, self.K_diff
         b = tridiag_matvec(md, me, V_hat)
         if th < 1.0:
             b -= (1.0 - th) * dt * tridiag_matvec(kd, ke, V_hat)
         if self.coupling == "lagged":
             b -= dt * tridiag_matvec(*self.K, phi_e)
-        if multiple > 1:
-            A = self._A_long.get(multiple)
-            if A is None:
-                A = self._A_long[multiple] = _SPDTridiagonal(md + dt * kd, me + dt * ke, self.solver)
-            return A.solve(b)
-        return (self._A_ie if th == 1.0 else self._A).solve(b)
+        return A.solve(b)
 
     def extracellular_solve(self, V, i_e=None):
         """Step 3: phi_e from V (and nodal values of i_e [uA/mm^3], the I_s1 of eq. 3.19), zero mean."""
@@ -651,23 +665,33 @@ class Fibre:
         clock = _time.perf_counter
         t_start, cpu_start = clock(), _time.process_time()
 
+        firing_list, pulse_list = firing.tolist(), pulse_ticks.tolist()
+
         def stim_on(tm):
-            j = np.searchsorted(firing, tm, side="right") - 1
-            return j >= 0 and tm < firing[j] + pr.stimulus_duration
+            j = bisect.bisect_right(firing_list, tm) - 1
+            return j >= 0 and tm < firing_list[j] + pr.stimulus_duration
 
         strang = self.splitting == "strang"
         half_done = False  # Strang: this step's leading half-reaction was merged into the last step's trailing one
         V_old = fV * Y[self.iv]
+        linalg, lagged = self._linalg, self.coupling == "lagged"
+        if linalg is not None:
+            from ._fibre_step import track_activation
+
+            Vd = np.empty(n)  # the activation sample, rewritten each step
+            phi = phi.copy()  # phi_e, updated in place
+            best_k = best_k.astype(np.int64)
+            above_b, done_b = above.view(np.uint8), done.view(np.uint8)  # the same memory as above and done
         tick, step, mult = 0, 0, 1  # time in multiples of dt; steps taken; this step's multiple of dt
         step_t, step_h = [], []  # start and length of each step (activation times)
         n_long = 0
         while tick < n_steps:
             if adaptive:
                 nxt = min((tick // every + 1) * every, (tick // every_murf + 1) * every_murf, n_steps)
-                j = np.searchsorted(pulse_ticks, tick, side="right")
-                if j < len(pulse_ticks):
-                    nxt = min(nxt, max(int(pulse_ticks[j]), tick + 1))
-                if stim_on((tick + 0.5) * dt) or (j > 0 and tick * dt < firing[j - 1] + pr.stimulus_duration + dt):
+                j = bisect.bisect_right(pulse_list, tick)
+                if j < len(pulse_list):
+                    nxt = min(nxt, max(pulse_list[j], tick + 1))
+                if stim_on((tick + 0.5) * dt) or (j > 0 and tick * dt < firing_list[j - 1] + pr.stimulus_duration + dt):
                     mult = 1
                 if tick + mult > nxt or tick % mult:
                     mult = max(d for d in levels if tick + d <= nxt and tick % d == 0) if tick + 1 <= nxt else 1
@@ -701,14 +725,19 @@ class Fibre:
             c1 = clock()
             timing["reaction"] += c1 - c0
             smooth = self.theta < 1.0 and any(stim_on(t + f * dt) for f in (0.5, -0.5, -1.5, -2.5))
-            Y[self.iv] = self.diffusion_step(fV * Y[self.iv], phi, implicit_euler=smooth, multiple=mult) / fV
-            c2 = clock()
-            timing["diffusion"] += c2 - c1
             # the sample for activation times: after the diffusion (Godunov: the end of the step;
             # Strang: half a reaction step short of it, i.e. at about t + dt/2 for the reaction)
-            Vd = fV * Y[self.iv]
-            phi = self.extracellular_solve(Vd)
-            timing["extracellular"] += clock() - c2
+            if linalg is not None:  # both solves in one call (their time is the diffusion's)
+                th_s, dt_s, A_s = self._diffusion_matrix(smooth, mult)
+                linalg.diffuse(Y[self.iv], fV, phi, A_s.df, A_s.ef, th_s, dt_s, lagged, Vd)
+                timing["diffusion"] += clock() - c1
+            else:
+                Y[self.iv] = self.diffusion_step(fV * Y[self.iv], phi, implicit_euler=smooth, multiple=mult) / fV
+                c2 = clock()
+                timing["diffusion"] += c2 - c1
+                Vd = fV * Y[self.iv]
+                phi = self.extracellular_solve(Vd)
+                timing["extracellular"] += clock() - c2
             if strang:
                 c0 = clock()
                 on_now = stim_on(t + 0.75 * dt)
@@ -718,25 +747,30 @@ class Fibre:
                 self._react(stepper, (t + 0.5 * dt) / ft, (dt if merge else 0.5 * dt) / ft, Y, P, U)
                 half_done = merge
                 timing["reaction"] += clock() - c0
-            if not np.all(np.isfinite(Vd)):
-                bad = int(np.argmax(~np.isfinite(Vd)))
+            if linalg is not None:  # the activation bookkeeping below, in one call
+                bad = track_activation(Vd, V_old, h, step, best_rate, best_k, rates, prev_rate, above_b, done_b,
+                                       peak, activation_threshold)
+                rate = prev_rate
+            else:
+                bad = int(np.argmax(~np.isfinite(Vd))) if not np.all(np.isfinite(Vd)) else -1
+            if bad >= 0:
                 raise IntegrationError(f"{k.name}: V became non-finite at t = {t + dt:.6g} ms, node {bad}")
-            # activation bookkeeping
-            rate = (Vd - V_old) / h
-            V_old = Vd
-            live = ~done
-            better = live & (rate > best_rate)
-            best_rate[better] = rate[better]
-            best_k[better] = step
-            rates[0, better] = prev_rate[better]
-            rates[1, better] = rate[better]
-            just_after = live & (best_k == step - 1)
-            rates[2, just_after] = rate[just_after]
-            now_above = Vd > activation_threshold
-            done |= above & ~now_above
-            above = now_above
-            prev_rate = rate
-            np.maximum(peak, Vd, out=peak)
+            if linalg is None:
+                rate = (Vd - V_old) / h
+                V_old = Vd
+                live = ~done
+                better = live & (rate > best_rate)
+                best_rate[better] = rate[better]
+                best_k[better] = step
+                rates[0, better] = prev_rate[better]
+                rates[1, better] = rate[better]
+                just_after = live & (best_k == step - 1)
+                rates[2, just_after] = rate[just_after]
+                now_above = Vd > activation_threshold
+                done |= above & ~now_above
+                above = now_above
+                prev_rate = rate
+                np.maximum(peak, Vd, out=peak)
             if adaptive:  # each block's longest step from its fastest node; the diffusion's from the fastest
                 fastest = np.maximum(np.maximum.reduceat(np.abs(rate), starts), 1e-300)
                 cap = level_arr[np.maximum(np.searchsorted(level_arr, dv_max / (dt * fastest), side="right") - 1, 0)]

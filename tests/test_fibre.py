@@ -425,3 +425,47 @@ def test_a_centre_stimulated_cv_is_the_end_stimulated_cv_over_the_same_distances
     same = end.conduction_velocity(a - s, b - s)
     assert centre.conduction_velocity() == pytest.approx(same, rel=2e-3)
     assert end.conduction_velocity() > 1.01 * same  # farther from the stimulus: faster
+
+
+# -- the compiled step between reactions (speed issue, item 1) --------------------------------------------------
+
+@pytest.mark.parametrize("opts, adaptive", [
+    (dict(), False),
+    (dict(), True),
+    (dict(splitting="strang", theta=0.5, coupling="implicit"), False),
+    (dict(lumped_mass=True), False),
+])
+def test_the_compiled_diffusion_and_bookkeeping_give_the_numpy_results_to_the_bit(opts, adaptive):
+    """FibreLinearAlgebra.diffuse and track_activation do the NumPy code's operations in its order: V, phi_e,
+    the A states, the activation times and the peaks of a run are the same to the bit with and without them
+    (Godunov and the adaptive run, Strang with Crank-Nicolson and the implicit coupling, a lumped mass)."""
+    p = FibreParameters(length=6.0, dx=0.125, stimulus_node="centre")
+    runs = []
+    for compiled in (True, False):
+        f = Fibre(FAST, p, **opts)
+        assert f._linalg is not None
+        if not compiled:
+            f._linalg = None
+        runs.append(f.run(6.0, firing_times=(0.5, 4.0), dt_record=0.5, adaptive=adaptive, probes=(3,)))
+    a, b = runs
+    for name in ("V", "phi_e", "activation_time", "peak_V", "y_final"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    for name in a.murf:
+        assert np.array_equal(a.murf[name], b.murf[name]), name
+    assert np.isfinite(a.activation_time).all()
+
+
+def test_the_compiled_step_reports_a_non_finite_v_and_checks_its_arrays():
+    from myoforge.runtime._fibre_step import track_activation
+
+    n = 5
+    V = np.array([0.0, 1.0, np.nan, 2.0, np.inf])
+    args = [np.zeros(n), 0.01, 3, np.full(n, -np.inf), np.full(n, -1, np.int64), np.zeros((3, n)), np.zeros(n),
+            np.zeros(n, np.uint8), np.zeros(n, np.uint8), np.zeros(n), -20.0]
+    assert track_activation(V, *args) == 2
+    assert np.array_equal(args[0], np.zeros(n))  # nothing updated
+    with pytest.raises(ValueError, match="5 nodes"):
+        track_activation(V, np.zeros(4), *args[1:])
+    f = Fibre(FAST, FibreParameters(length=1.0, dx=0.25))
+    with pytest.raises(ValueError, match="5 nodes"):
+        f._linalg.diffuse(np.zeros(4), 1.0, np.zeros(5), np.ones(5), np.zeros(4), 1.0, 0.01, True, np.zeros(5))

@@ -1,0 +1,171 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False
+"""The fibre's work between two reaction steps in one compiled call each (runtime/fibre.py).
+
+``FibreLinearAlgebra.diffuse``: the diffusion step (right-hand side, LAPACK's pttrs on the factors
+``Fibre`` made with pttrf) and the extracellular solve that follows it; ``track_activation``: the
+per-node bookkeeping of the activation times.  Both do what the NumPy code in ``Fibre`` does, in the
+same order of operations, so that the two give the same numbers to the bit (tests/test_fibre.py); the
+NumPy code stays for the banded solver and as the reference.  LAPACK and BLAS are SciPy's, reached
+through the function pointers that scipy.linalg.cython_lapack / cython_blas export, so nothing of
+SciPy is needed to build this module.
+"""
+from cpython.pycapsule cimport PyCapsule_GetName, PyCapsule_GetPointer
+from libc.math cimport isfinite
+
+ctypedef void (*pttrs_fn)(int *n, int *nrhs, double *d, double *e, double *b, int *ldb, int *info) noexcept nogil
+ctypedef double (*ddot_fn)(int *n, double *x, int *incx, double *y, int *incy) noexcept nogil
+
+cdef pttrs_fn _pttrs = NULL
+cdef ddot_fn _ddot = NULL
+
+
+cdef void *_exported(module, str name) except NULL:
+    cap = module.__pyx_capi__[name]
+    return PyCapsule_GetPointer(cap, PyCapsule_GetName(cap))
+
+
+def _load():
+    global _pttrs, _ddot
+    from scipy.linalg import cython_blas, cython_lapack
+
+    _pttrs = <pttrs_fn>_exported(cython_lapack, "dpttrs")
+    _ddot = <ddot_fn>_exported(cython_blas, "ddot")
+
+
+_load()
+
+
+cdef inline void _matvec(const double *d, const double *e, const double *x, double *y, int n) noexcept nogil:
+    """y = A x for the symmetric tridiagonal (d, e), summed as fibre.tridiag_matvec does."""
+    cdef int i
+    for i in range(n):
+        y[i] = d[i] * x[i]
+    for i in range(n - 1):
+        y[i] += e[i] * x[i + 1]
+    for i in range(1, n):
+        y[i] += e[i - 1] * x[i - 1]
+
+
+cdef class FibreLinearAlgebra:
+    """The fibre's tridiagonal matrices (mass M, the diffusion's stiffness K_diff, the lagged coupling's K) and
+    the factors of the extracellular operator without its pinned first row (pttrf of L[1:, 1:])."""
+    cdef double[::1] md, me, kdd, kde, kd, ke, ld, le, w, x, b, t
+    cdef int n
+
+    def __init__(self, M, K_diff, K, L_factors, mean_weights):
+        self.md, self.me = [memoryview_of(a) for a in M]
+        self.kdd, self.kde = [memoryview_of(a) for a in K_diff]
+        self.kd, self.ke = [memoryview_of(a) for a in K]
+        self.ld, self.le = [memoryview_of(a) for a in L_factors]
+        self.w = memoryview_of(mean_weights)
+        self.n = self.md.shape[0]
+        if (self.me.shape[0] != self.n - 1 or self.kdd.shape[0] != self.n or self.kd.shape[0] != self.n
+                or self.ld.shape[0] != self.n - 1 or self.w.shape[0] != self.n or self.n < 3):
+            raise ValueError("inconsistent fibre matrices")
+        import numpy as np
+
+        self.x = np.empty(self.n)
+        self.b = np.empty(self.n)
+        self.t = np.empty(self.n)
+
+    def diffuse(self, double[::1] v, double fV, double[::1] phi, double[::1] af, double[::1] ae, double theta,
+                double dt, bint lagged, double[::1] V_out):
+        """One diffusion step and the extracellular solve after it, in place.
+
+        ``v``: the model's V after the reaction (model units; ``fV`` converts to mV), overwritten with V after the
+        diffusion; ``phi``: phi_e of the last step in, the new one out; (``af``, ``ae``): pttrf factors of
+        M + theta dt K_diff; ``V_out``: V after the diffusion in mV (the activation sample)."""
+        cdef int n = self.n, i, one = 1, info = 0, m = n - 1
+        if v.shape[0] != n or phi.shape[0] != n or af.shape[0] != n or ae.shape[0] != n - 1 or V_out.shape[0] != n:
+            raise ValueError(f"diffuse: arrays must have {n} nodes")
+        cdef double *x = &self.x[0]
+        cdef double *b = &self.b[0]
+        cdef double *t = &self.t[0]
+        cdef double c = (1.0 - theta) * dt
+        cdef double mean
+        with nogil:
+            for i in range(n):
+                x[i] = fV * v[i]
+            _matvec(&self.md[0], &self.me[0], x, b, n)
+            if theta < 1.0:
+                _matvec(&self.kdd[0], &self.kde[0], x, t, n)
+                for i in range(n):
+                    b[i] -= c * t[i]
+            if lagged:
+                _matvec(&self.kd[0], &self.ke[0], &phi[0], t, n)
+                for i in range(n):
+                    b[i] -= dt * t[i]
+            _pttrs(&n, &one, &af[0], &ae[0], b, &n, &info)
+        if info != 0:
+            raise _linalg_error(info)
+        with nogil:
+            for i in range(n):
+                v[i] = b[i] / fV
+                V_out[i] = fV * v[i]
+            # phi_e: -K V on the nodes but the pinned first, then zero mean
+            _matvec(&self.kd[0], &self.ke[0], &V_out[0], t, n)
+            for i in range(1, n):
+                phi[i] = -t[i]
+            _pttrs(&m, &one, &self.ld[0], &self.le[0], &phi[1], &m, &info)
+            phi[0] = 0.0
+            mean = _ddot(&n, &self.w[0], &one, &phi[0], &one)
+            for i in range(n):
+                phi[i] = phi[i] - mean
+        if info != 0:
+            raise _linalg_error(info)
+
+
+def _linalg_error(int info):
+    import numpy as np
+
+    return np.linalg.LinAlgError(f"pttrs info {info}")
+
+
+def memoryview_of(a):
+    import numpy as np
+
+    cdef double[::1] view = np.ascontiguousarray(a, dtype=float)
+    return view
+
+
+def track_activation(const double[::1] V, double[::1] V_old, double h, long step, double[::1] best_rate,
+                     long[::1] best_k, double[:, ::1] rates, double[::1] rate, unsigned char[::1] above,
+                     unsigned char[::1] done, double[::1] peak, double threshold):
+    """The activation bookkeeping of one step (Fibre.run): the rate (V - V_old)/h into ``rate`` (the last step's
+    rate in, this one's out), the fastest rate of each node's first AP with the rates before and after it, the end
+    of the first AP (V back below ``threshold``), the peak V; V_old becomes V.  Returns the first node whose V is
+    not finite (nothing is updated then), or -1."""
+    cdef Py_ssize_t n = V.shape[0], i, bad = -1
+    cdef double r
+    cdef bint live, now_above
+    if not (V_old.shape[0] == n and best_rate.shape[0] == n and best_k.shape[0] == n and rates.shape[0] == 3
+            and rates.shape[1] == n and rate.shape[0] == n and above.shape[0] == n and done.shape[0] == n
+            and peak.shape[0] == n):
+        raise ValueError(f"track_activation: arrays must have {n} nodes")
+    with nogil:
+        for i in range(n):
+            if not isfinite(V[i]):
+                bad = i
+                break
+    if bad >= 0:
+        return bad
+    with nogil:
+        for i in range(n):
+            r = (V[i] - V_old[i]) / h
+            live = not done[i]
+            if live and r > best_rate[i]:
+                best_rate[i] = r
+                best_k[i] = step
+                rates[0, i] = rate[i]
+                rates[1, i] = r
+            if live and best_k[i] == step - 1:
+                rates[2, i] = r
+            now_above = V[i] > threshold
+            if above[i] and not now_above:
+                done[i] = 1
+            above[i] = now_above
+            rate[i] = r
+            if V[i] > peak[i]:
+                peak[i] = V[i]
+            V_old[i] = V[i]
+    return -1
