@@ -616,8 +616,16 @@ class Fibre:
         fV, ft = self.roles.voltage_factor, self.roles.time_factor  # model -> mV, ms
         stepper = self._make_stepper()
         if adaptive:  # blocks of nodes, each with its own reaction step (and, in the stepper, its own Jacobian)
-            B = self._block * 2
-            bounds = [(a, min(a + B, n)) for a in range(0, n, B)]
+            # blocks of B nodes whose edges are multiples of the stepper's block (each keeps its own Jacobians);
+            # the stimulated node lies at least block/2 nodes inside its block, not on an edge, where a waiting
+            # neighbour block's delayed reaction would meet the stimulus' steep V (activation times 30x closer
+            # to the fixed step's on the 40 Hz MURF)
+            blk = self._block
+            B = 2 * blk
+            r = self.stim_node % blk
+            first = self.stim_node - r if r >= blk // 2 or self.stim_node < blk else self.stim_node - r - blk
+            edges = sorted({0, n, *range(first % B, n, B)})
+            bounds = list(zip(edges[:-1], edges[1:]))
             seg_start = np.array([a for a, _ in bounds], dtype=np.intc)
             seg_end = np.array([b for _, b in bounds], dtype=np.intc)
             pend = np.zeros(len(bounds), dtype=np.int64)  # tick at which each block's pending reaction starts

@@ -403,6 +403,9 @@ def test_adaptive_steps_keep_the_murf_within_the_fixed_steps_accuracy():
         assert np.max(np.abs(ad.murf[name] - a)) < 0.005 * (a.max() - a.min()), name
     assert ad.conduction_velocity() == pytest.approx(fixed.conduction_velocity(), rel=0.005)
     assert np.isfinite(ad.activation_time).all()
+    # the stimulated node inside its block, not on an edge: activation times within 1e-3 ms of the fixed step's
+    # (7.6e-3 ms with the node on the edge of a block that waits while its neighbour is stimulated)
+    assert np.max(np.abs(ad.activation_time - fixed.activation_time)) < 1e-3
     assert ad.stats["reaction_rhs_cells"] < 0.5 * fixed.stats["reaction_rhs_cells"]
     assert ad.stats["long_steps"] > 0 and ad.stats["block_reactions_deferred"] > 0
     # step lengths are whole ticks, so equal steps keep the block's Jacobian (up to max_jac_age = 5 steps); with
