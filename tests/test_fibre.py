@@ -140,6 +140,13 @@ def test_generated_sparse_lu_solves_the_newton_system(ap_states):
         ref = np.linalg.solve(A, b[:, c])
         assert np.max(np.abs(x[:, c] - ref)) <= 1e-9 * np.max(np.abs(ref))
     assert mod.LU_NNZ >= mod.JAC_NNZ and sorted(mod.LU_ORDER) == list(range(k.n_states))
+    # one cell at a time (CVODE's Newton matrix; the tables' scalar path): the same bits as in the batch
+    for c in (0, 40, n - 1):
+        lu1 = mod.lu_factor_batch(gamma[c:c + 1], np.ascontiguousarray(jv[:, c:c + 1]))
+        assert np.array_equal(lu1[:, 0], lu[:, c])
+        x1 = np.ascontiguousarray(b[:, c:c + 1])
+        mod.lu_solve_batch(lu1, x1)
+        assert np.array_equal(x1[:, 0], x[:, c])
 
 
 @pytest.mark.parametrize("method, order", [("backward_euler", 1), ("sdirk2", 2)])
