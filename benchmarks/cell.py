@@ -14,7 +14,8 @@ state's maximum magnitude, as the issue measured Myokit), for
 - SciPy LSODA (odeint) on libcellml's generated Python code, the slow baseline,
   also cut at the pulse edges.
 
-and myoforge's own CVODE + KLU backend (if built).  Ratios are against Myokit
+and myoforge's own CVODE backend (if built), with the kernel's generated sparse
+LU (the default) and with KLU.  Ratios are against Myokit
 when it ran, else against the slow baseline.
 """
 from __future__ import annotations
@@ -118,7 +119,9 @@ def main():
     all_stats = {}
     if cvode_available():
         cpu, err, all_stats["cvode"] = run_myoforge("cvode")
-        rows.append(("myoforge CVODE+KLU in C, analytic sparse Jacobian", cpu, err))
+        rows.append(("myoforge CVODE + generated sparse LU, in C", cpu, err))
+        cpu, err, all_stats["cvode_klu"] = run_myoforge("cvode", linear_solver="klu")
+        rows.append(("myoforge CVODE + KLU, in C", cpu, err))
     cpu, err, all_stats["lsoda"] = run_myoforge("lsoda")
     rows.append(("myoforge LSODA (SciPy), compiled kernels + Jacobian", cpu, err))
     mk = run_myokit()

@@ -4,7 +4,8 @@ import numpy as np
 
 from cpython.pycapsule cimport PyCapsule_GetPointer
 
-from kernel_abi cimport mf_dfdp_fn, mf_inputs_default_fn, mf_jac_fn, mf_rhs_fn
+from kernel_abi cimport (mf_dfdp_fn, mf_inputs_default_fn, mf_jac_fn, mf_lu_factor_batch_fn, mf_lu_solve_batch_fn,
+                        mf_rhs_fn)
 
 cdef extern from "cvode_solver.h" nogil:
     ctypedef struct mf_sensitivities:
@@ -44,6 +45,9 @@ cdef extern from "cvode_solver.h" nogil:
         double *bad_t
         int *bad_count
         const mf_sensitivities *sens
+        mf_lu_factor_batch_fn lu_factor
+        mf_lu_solve_batch_fn lu_solve
+        int lu_nnz
     int MF_N_STATS
     int mf_cvode_has_sensitivities()
     int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long *stats,
@@ -57,13 +61,14 @@ HAS_SENSITIVITIES = bool(mf_cvode_has_sensitivities())
 
 def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin_inputs, const double[::1] edges,
           const double[::1] t_out, double rtol, const double[::1] atol, double max_step, long max_steps,
-          int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0, sens=None):
+          int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0, sens=None, str linear_solver="lu"):
     """Integrate; returns (states at t_out, last state, stats dict, None) or (..., (t_fail, message, bad)),
     bad = (t, state) of the last non-finite right-hand side (or None).
 
     ``sens``: None, or a dict with ``param`` (int per sensitivity: a parameter index, -1 for an initial
     value), ``pbar`` (scales), ``s0`` (n_sens x n, overwritten with the last sensitivities), ``s_out``
-    (n_out x n_sens x n, filled), ``staggered`` and ``error_control``: forward sensitivities (CVODES)."""
+    (n_out x n_sens x n, filled), ``staggered`` and ``error_control``: forward sensitivities (CVODES).
+    ``linear_solver``: ``"lu"`` (the kernel's generated sparse LU; KLU where the kernel has none) or ``"klu"``."""
     caps = module.c_functions()
     cdef mf_problem pb
     cdef int n = module.N_STATES
@@ -101,6 +106,12 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     pb.max_order = max_order
     pb.jac_eval_frequency = jac_eval_frequency
     pb.lsetup_frequency = lsetup_frequency
+    if linear_solver not in ("lu", "klu"):
+        raise ValueError(f"linear_solver must be 'lu' or 'klu', got {linear_solver!r}")
+    use_lu = linear_solver == "lu" and "lu_factor_batch" in caps and module.LU_NNZ > 0
+    pb.lu_factor = <mf_lu_factor_batch_fn>PyCapsule_GetPointer(caps["lu_factor_batch"], b"myoforge.lu_factor_batch") if use_lu else NULL
+    pb.lu_solve = <mf_lu_solve_batch_fn>PyCapsule_GetPointer(caps["lu_solve_batch"], b"myoforge.lu_solve_batch") if use_lu else NULL
+    pb.lu_nnz = module.LU_NNZ if use_lu else 0
     bad = np.zeros(max(n, 1))
     cdef double[::1] bad_y = bad
     cdef double bad_t = 0.0

@@ -28,7 +28,8 @@ from .results import CellResult
 
 ERROR_CONTROLS = ("mixed", "absolute", "relative")
 BACKENDS = ("auto", "lsoda", "cvode")
-CVODE_OPTIONS = ("max_order", "jac_eval_frequency", "lsetup_frequency")
+CVODE_OPTIONS = ("max_order", "jac_eval_frequency", "lsetup_frequency", "linear_solver")
+LINEAR_SOLVERS = ("lu", "klu")
 
 
 def default_inputs(kernel: Kernel, parameters=None) -> dict:
@@ -165,7 +166,7 @@ def simulate(
     backend:
         ``"lsoda"`` (ODEPACK LSODA via SciPy: Adams/BDF switching as in the
         thesis, always available, the RHS called from Python), ``"cvode"``
-        (SUNDIALS CVODE BDF + KLU on the sparse analytic Jacobian, all in C;
+        (SUNDIALS CVODE BDF on the sparse analytic Jacobian and LU, all in C;
         built when SUNDIALS is found) or ``"auto"`` (CVODE where it is built
         and the inputs allow it, else LSODA).  ``benchmarks/cell.py`` compares them.
     cvode_options:
@@ -177,6 +178,10 @@ def simulate(
         "lsetup_frequency": 5}`` takes about 40 % fewer steps on the Shorten
         model, but its global error at the same rtol is about twice as large;
         ``benchmarks/cell.py`` prints the work-precision comparison.
+        ``linear_solver``: ``"lu"`` (default: the kernel's own generated sparse
+        LU of I - gamma J, made afresh for each gamma, the Jacobian kept as
+        CVODE says) or ``"klu"`` (SUNDIALS' KLU on the assembled matrix);
+        kernels without an LU plan use KLU.
     sensitivities:
         Names of declared parameters and of states (for their initial values)
         whose forward sensitivities to integrate with the states, on CVODES
@@ -255,7 +260,10 @@ def simulate(
     if options and backend != "cvode":
         raise ValueError("cvode_options apply to backend='cvode' only")
     for key, value in options.items():
-        if int(value) != value or value < 0:
+        if key == "linear_solver":
+            if value not in LINEAR_SOLVERS:
+                raise ValueError(f"cvode_options['linear_solver'] must be one of {list(LINEAR_SOLVERS)}, got {value!r}")
+        elif isinstance(value, str) or int(value) != value or value < 0:
             raise ValueError(f"cvode_options[{key!r}] must be a non-negative integer, got {value!r}")
     show = progress and sys.stderr.isatty()
     if backend == "none":
@@ -440,7 +448,8 @@ def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         return _cvode.solve(
             kernel.module, np.ascontiguousarray(y), np.ascontiguousarray(p), u_seg, mode == "builtin",
             np.ascontiguousarray(edges, dtype=float), np.ascontiguousarray(t_eval), float(rtol_v[0]),
-            np.ascontiguousarray(atol_v), float(max_step), int(max_steps), **{k: int(v) for k, v in opts.items()},
+            np.ascontiguousarray(atol_v), float(max_step), int(max_steps),
+            **{k: (v if k == "linear_solver" else int(v)) for k, v in opts.items()},
             sens=sens.arguments(len(t_eval)) if sens is not None else None)
 
     options = dict(options or {})

@@ -1,6 +1,8 @@
-/* C-level stiff backend: SUNDIALS CVODE (BDF, Newton) with the KLU sparse
-   direct solver on a myoforge kernel's analytic CSR Jacobian.  No Python in
-   the loop: the kernel's C functions are called directly.
+/* C-level stiff backend: SUNDIALS CVODE (BDF, Newton) on a myoforge kernel's
+   analytic CSR Jacobian, its Newton systems solved with the kernel's own
+   generated sparse LU (a linear-system function and a direct SUNLinearSolver
+   of our own), or with KLU where the kernel has no LU plan.  No Python in the
+   loop: the kernel's C functions are called directly.
 
    The span is cut at `edges`; CVODE is re-initialised at each edge (so no
    step straddles a stimulus edge), with a stop time at the segment's end.
@@ -41,6 +43,11 @@ typedef struct {
     int *bad_count;
     const mf_sensitivities *sens;
     double *jv, *dv;  /* scratch: Jacobian and df/dp values, for the sensitivity right-hand side */
+    /* the generated-LU linear solver: the Jacobian it was made from, its factors, evaluations made */
+    mf_lu_factor_batch_fn lu_factor;
+    mf_lu_solve_batch_fn lu_solve;
+    double *jl, *lu;
+    long n_jac;
 } mf_data;
 
 int mf_cvode_has_sensitivities(void)
@@ -99,6 +106,62 @@ static int jac_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J, void *use
     return 0;
 }
 
+/* The Newton matrix I - gamma J from the kernel's own Jacobian and sparse LU (CVodeSetLinSysFn): J is
+   evaluated when CVODE says it is stale (jok false), and kept otherwise; the factors are made for the
+   current gamma every time.  The SUNMatrix A is not used.  Returns 1 (recoverable: CVODE cuts the step)
+   if a factor is not finite. */
+static int linsys_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix A, sunbooleantype jok,
+                     sunbooleantype *jcur, sunrealtype gamma, void *user, N_Vector t1, N_Vector t2, N_Vector t3)
+{
+    (void)fy; (void)A; (void)t1; (void)t2; (void)t3;
+    mf_data *d = (mf_data *)user;
+    if (!jok) {
+        double tc = set_inputs(d, t);
+        d->jac(tc, N_VGetArrayPointer(y), d->p, d->u, d->jl);
+        d->n_jac += 1;
+        *jcur = SUNTRUE;
+    } else {
+        *jcur = SUNFALSE;
+    }
+    double g = gamma;
+    d->lu_factor(1, &g, d->jl, d->lu);
+    return 0;
+}
+
+/* A SUNLinearSolver of the direct kind whose set-up is done by linsys_cb: solve x = (LU)^-1 b. */
+static SUNLinearSolver_Type lu_gettype(SUNLinearSolver S) { (void)S; return SUNLINEARSOLVER_DIRECT; }
+static SUNLinearSolver_ID lu_getid(SUNLinearSolver S) { (void)S; return SUNLINEARSOLVER_CUSTOM; }
+static int lu_setup(SUNLinearSolver S, SUNMatrix A) { (void)S; (void)A; return 0; }
+static int lu_solve(SUNLinearSolver S, SUNMatrix A, N_Vector x, N_Vector b, sunrealtype tol)
+{
+    (void)A; (void)tol;
+    mf_data *d = (mf_data *)S->content;
+    double *xx = N_VGetArrayPointer(x);
+    N_VScale(1.0, b, x);
+    d->lu_solve(1, d->lu, xx);
+    for (int i = 0; i < d->n; ++i)
+        if (!isfinite(xx[i])) return SUNLS_PACKAGE_FAIL_REC; /* a singular pivot: CVODE cuts the step */
+    return 0;
+}
+static int lu_free(SUNLinearSolver S)
+{
+    if (S) { S->content = NULL; SUNLinSolFreeEmpty(S); }
+    return 0;
+}
+
+static SUNLinearSolver generated_lu_solver(mf_data *d, SUNContext ctx)
+{
+    SUNLinearSolver S = SUNLinSolNewEmpty(ctx);
+    if (!S) return NULL;
+    S->ops->gettype = lu_gettype;
+    S->ops->getid = lu_getid;
+    S->ops->setup = lu_setup;
+    S->ops->solve = lu_solve;
+    S->ops->free = lu_free;
+    S->content = d;
+    return S;
+}
+
 #ifdef MF_CVODES
 /* ds_i/dt = J s_i + df/dp_i for all i at once: one Jacobian and one df/dp evaluation per call. */
 static int fs_cb(int ns, sunrealtype t, N_Vector y, N_Vector ydot, N_Vector *ys, N_Vector *ysdot, void *user,
@@ -142,8 +205,10 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     int ns = sp ? sp->n_sens : 0;
     N_Vector *ys = NULL;
     double *scratch = NULL;
+    double *lu_store = NULL;
+    int own_lu = pb->lu_factor && pb->lu_solve && pb->lu_nnz > 0;
     mf_data d = {pb->rhs, pb->jac, pb->inputs, pb->p, pb->u, 0.0, 0.0, pb->indptr, pb->indices, n, pb->nnz,
-                 pb->bad_y, pb->bad_t, pb->bad_count, sp, NULL, NULL};
+                 pb->bad_y, pb->bad_t, pb->bad_count, sp, NULL, NULL, pb->lu_factor, pb->lu_solve, NULL, NULL, 0};
     if (pb->bad_count) *pb->bad_count = 0;
     memset(stats, 0, sizeof(long) * MF_N_STATS);
     message[0] = '\0';
@@ -166,10 +231,21 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     char last_error[256] = "";
     CHECK(CVodeSetErrHandlerFn(mem, err_handler, last_error), "CVodeSetErrHandlerFn");
     A = SUNSparseMatrix(n, n, pb->nnz > 0 ? pb->nnz : 1, CSR_MAT, ctx);
-    LS = SUNLinSol_KLU(yv, A, ctx);
-    if (!A || !LS) { snprintf(message, message_len, "cannot create the KLU solver"); status = -1; goto done; }
+    if (own_lu) {
+        /* the kernel's sparse LU: no matrix assembly (copy, scale, add I) and no KLU per set-up; the
+           matrix A is only what CVLS asks for */
+        lu_store = (double *)malloc(sizeof(double) * ((size_t)(pb->nnz > 0 ? pb->nnz : 1) + (size_t)pb->lu_nnz));
+        if (!lu_store) { snprintf(message, message_len, "cannot allocate the LU factors"); status = -1; goto done; }
+        d.jl = lu_store;
+        d.lu = lu_store + (pb->nnz > 0 ? pb->nnz : 1);
+        LS = generated_lu_solver(&d, ctx);
+    } else {
+        LS = SUNLinSol_KLU(yv, A, ctx);
+    }
+    if (!A || !LS) { snprintf(message, message_len, "cannot create the linear solver"); status = -1; goto done; }
     CHECK(CVodeSetLinearSolver(mem, LS, A), "CVodeSetLinearSolver");
-    CHECK(CVodeSetJacFn(mem, jac_cb), "CVodeSetJacFn");
+    if (own_lu) CHECK(CVodeSetLinSysFn(mem, linsys_cb), "CVodeSetLinSysFn");
+    else CHECK(CVodeSetJacFn(mem, jac_cb), "CVodeSetJacFn");
     if (sp) {
 #ifdef MF_CVODES
         scratch = (double *)malloc(sizeof(double) * ((size_t)(pb->nnz > 0 ? pb->nnz : 1) + (size_t)(sp->dfdp_nnz > 0 ? sp->dfdp_nnz : 1)));
@@ -242,7 +318,8 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
             long v;
             CVodeGetNumSteps(mem, &v); stats[0] += v;
             CVodeGetNumRhsEvals(mem, &v); stats[1] += v;
-            CVodeGetNumJacEvals(mem, &v); stats[2] += v;
+            CVodeGetNumJacEvals(mem, &v); stats[2] += own_lu ? d.n_jac : v;
+            d.n_jac = 0;
             CVodeGetNumLinSolvSetups(mem, &v); stats[3] += v;
             CVodeGetNumErrTestFails(mem, &v); stats[4] += v;
             CVodeGetNumNonlinSolvConvFails(mem, &v); stats[5] += v;
@@ -263,6 +340,7 @@ done:
     }
     free(scratch);
     if (LS) SUNLinSolFree(LS);
+    free(lu_store);
     if (A) SUNMatDestroy(A);
     if (mem) CVodeFree(&mem);
     if (atol) N_VDestroy(atol);

@@ -1,4 +1,4 @@
-/* The C-level CVODE + KLU backend of myoforge.runtime (see cvode_solver.c). */
+/* The C-level CVODE backend of myoforge.runtime, with KLU or the kernel's own sparse LU (see cvode_solver.c). */
 #ifndef MF_CVODE_SOLVER_H
 #define MF_CVODE_SOLVER_H
 
@@ -46,6 +46,11 @@ typedef struct {
     double *bad_t;           /* out: its time */
     int *bad_count;          /* out: how many non-finite right-hand-side evaluations there were */
     const mf_sensitivities *sens; /* NULL: none */
+    /* the kernel's generated sparse LU of I - gamma J (one cell of the batch kernels), for CVODE's Newton
+       systems in place of KLU; NULL: KLU */
+    mf_lu_factor_batch_fn lu_factor;
+    mf_lu_solve_batch_fn lu_solve;
+    int lu_nnz;
 } mf_problem;
 
 /* 1 if this build carries forward sensitivities (SUNDIALS' CVODES), else 0 (CVODE). */

@@ -174,6 +174,28 @@ def test_cvode_options(kernel):
 
 
 @needs_cvode
+def test_cvode_newton_systems_on_the_generated_lu_match_klu(kernel):
+    """CVODE's Newton systems solved with the kernel's own sparse LU (the default) or with KLU: both within
+    1e-5 of each state's range of the independent reference (libcellml + Radau) at rtol 1e-8, with about the
+    same work (a wrong factor or solve would show as many more right-hand sides and Newton failures)."""
+    ref = np.load(REFERENCE / "shorten_fast.npz")
+    span = np.ptp(ref["states"], axis=0)
+    span[span == 0] = 1.0
+    runs = {}
+    for ls in ("lu", "klu"):
+        r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend="cvode",
+                     cvode_options={"linear_solver": ls})
+        assert np.max(np.abs(r.states - ref["states"]) / span) <= 1e-5, ls
+        runs[ls] = r.stats
+    lu, klu = runs["lu"], runs["klu"]
+    assert 0 < lu["jacobian_evaluations"] <= lu["lu_factorisations"]
+    assert lu["rhs_evaluations"] < 1.2 * klu["rhs_evaluations"]
+    assert lu["nonlinear_convergence_failures"] <= klu["nonlinear_convergence_failures"] + 10
+    with pytest.raises(ValueError, match="linear_solver"):
+        simulate(kernel, 1.0, backend="cvode", cvode_options={"linear_solver": "dense"})
+
+
+@needs_cvode
 def test_cvode_retries_with_a_fresh_jacobian_after_convergence_failure():
     """The 0D heart model (valves switching with a 1e-5 s relaxation, no event location) stalls
     CVODE's Newton at t ~ 0.5 s with the default Jacobian reuse (Myokit's CVODES stalls at 0.85 s
