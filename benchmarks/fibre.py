@@ -128,12 +128,14 @@ def murf_trains(duration, heun_ms, repeat=1):
             t0 = time.process_time()
             r = Fibre(model, p, dt=dt, **{k: v for k, v in kw.items() if k in ("reaction", "reaction_substeps")}).run(
                 span, firing_times=[f for f in firing if f < span], dt_record=1.0,
-                **{k: v for k, v in kw.items() if k == "adaptive"})
+                **{k: v for k, v in kw.items() if k in ("adaptive", "dv_max")})
             return r, time.process_time() - t0
 
         ref, _ = go(dt=0.005)
         ref_short = None
         rows = [("fixed dt 0.01", *go()), ("adaptive", *go(adaptive=True))]
+        # a looser V bound than the default 0.25 mV: what it saves, and what it costs in error
+        extra = [("adaptive, dv_max 0.5 mV", *go(adaptive=True, dv_max=0.5))]
         for _ in range(repeat - 1):  # the least CPU of ``repeat`` runs each, alternating (noisy hosts)
             for i, kw in enumerate(({}, {"adaptive": True})):
                 r_again, cpu_again = go(**kw)
@@ -147,7 +149,8 @@ def murf_trains(duration, heun_ms, repeat=1):
         else:
             raise SystemExit(f"{model}: Heun unstable up to 160 sub-steps per 0.01 ms")
         fixed_cpu = rows[0][2]
-        for label, r, cpu in rows + [(f"Heun, {nsub} sub-steps ({heun_ms:g} ms)", r_h, cpu_h * duration / heun_ms)]:
+        for label, r, cpu in rows + extra + [(f"Heun, {nsub} sub-steps ({heun_ms:g} ms)", r_h,
+                                               cpu_h * duration / heun_ms)]:
             m = len(r.t_murf)
             if m != len(ref.t_murf):
                 ref_short = ref_short or {n: ref.murf[n][:m] for n in ref.murf}

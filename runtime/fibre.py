@@ -549,8 +549,9 @@ class Fibre:
         one step at the end of its wait (Godunov splitting with the diffusion steps in between), and every
         block reacts at every recording time.  While no node moves (all blocks at the longest step), the
         diffusion steps are as long too.  The stimulated block has steps of ``dt`` from ``lead`` ms before
-        each pulse to ``dt`` after it.  Needs Godunov splitting, implicit Euler diffusion and an implicit
-        reaction (SDIRK2, L-stable, or backward Euler).
+        each pulse to ``dt`` after it, and the stimulated node lies inside its block, not on an edge.
+        docs/fibre.md has the error and cost of a looser ``dv_max``.  Needs Godunov splitting, implicit
+        Euler diffusion and an implicit reaction (SDIRK2, L-stable, or backward Euler).
 
         A pulse is on during the reaction steps whose midpoint lies inside
         ``[t_k, t_k + stimulus_duration)`` (pulse edges on the dt grid are exact).
