@@ -89,7 +89,9 @@ class BuildKernels(build_ext):
         ))
         exts.append(Extension(
             "myoforge.runtime._batch", ["runtime/_batch.pyx", "runtime/batch_solver.c"],
-            include_dirs=["runtime", abi_dir], extra_compile_args=["-O2"],
+            # the kernels' flags: the Newton loops' vector work vectorised (-O2 left every loop scalar), no FMA
+            # contraction (-ffp-contract=off), so the same bits as before
+            include_dirs=["runtime", abi_dir], extra_compile_args=[*codegen.build.kernel_cflags(), "-fno-wrapv"],
         ))
         exts.append(Extension(
             "myoforge.runtime._fibre_step", ["runtime/_fibre_step.pyx"], extra_compile_args=["-O2"],
