@@ -409,7 +409,7 @@ def _progress(kernel, t, t_end, on):
 
 
 def cvode_available() -> bool:
-    """Whether the CVODE + KLU backend was built (SUNDIALS found at build time)."""
+    """Whether the CVODE backend was built (SUNDIALS found at build time)."""
     try:
         from . import _cvode  # noqa: F401
     except ImportError:
@@ -428,7 +428,7 @@ def _cvode_inputs(proto_list):
 
 def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress,
                      options=None, sens=None):
-    """SUNDIALS CVODE (BDF) with KLU on the analytic CSR Jacobian, entirely in C."""
+    """SUNDIALS CVODE (BDF) on the analytic CSR Jacobian and the kernel's sparse LU (or KLU), entirely in C."""
     if not cvode_available():
         raise ValueError("the CVODE backend was not built (install SUNDIALS with KLU, e.g. Debian's "
                          "libsundials-dev, and reinstall myoforge); use backend='lsoda'")

@@ -520,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-step", type=_number("nonnegative"), default=0.0,
                    help="largest step, in the model's time units (0: no limit)")
     s.add_argument("--backend", choices=("auto", "lsoda", "cvode"), default="auto",
-                   help="auto: CVODE+KLU in C where built, else LSODA (SciPy)")
+                   help="auto: CVODE in C where built, else LSODA (SciPy)")
     s.add_argument("--plot", default=None, metavar="PNG")
     s.add_argument("--plot-states", type=lambda v: [x.strip() for x in v.split(",") if x.strip()], default=None,
                    metavar="C/V,C/V", help="what --plot shows, one panel each (states, outputs or inputs; default: "
