@@ -328,7 +328,7 @@ def _lift_equations(analysed: AnalysedModel):
     # Initial values of states, possibly referring to constants or computed constants.
     numeric = dict(constants)
     for sym, expr in assignments:
-        if meta[sym].role == "algebraic" and expr.free_symbols <= set(numeric):
+        if meta[sym].role == "algebraic" and expr.free_symbols <= numeric.keys():
             try:  # xreplace of its own symbols: one pass (subs with every constant took 11 s on Heijman 2011)
                 numeric[sym] = float(expr.xreplace({s: numeric[s] for s in expr.free_symbols}))
             except (TypeError, ValueError):
