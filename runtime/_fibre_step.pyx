@@ -9,6 +9,8 @@ NumPy code stays for the banded solver and as the reference.  LAPACK and BLAS ar
 through the function pointers that scipy.linalg.cython_lapack / cython_blas export, so nothing of
 SciPy is needed to build this module.
 """
+import numpy as np
+
 from cpython.pycapsule cimport PyCapsule_GetName, PyCapsule_GetPointer
 from libc.math cimport isfinite
 
@@ -53,17 +55,15 @@ cdef class FibreLinearAlgebra:
     cdef int n
 
     def __init__(self, M, K_diff, K, L_factors, mean_weights):
-        self.md, self.me = [memoryview_of(a) for a in M]
-        self.kdd, self.kde = [memoryview_of(a) for a in K_diff]
-        self.kd, self.ke = [memoryview_of(a) for a in K]
-        self.ld, self.le = [memoryview_of(a) for a in L_factors]
-        self.w = memoryview_of(mean_weights)
+        self.md, self.me = [np.ascontiguousarray(a, dtype=float) for a in M]
+        self.kdd, self.kde = [np.ascontiguousarray(a, dtype=float) for a in K_diff]
+        self.kd, self.ke = [np.ascontiguousarray(a, dtype=float) for a in K]
+        self.ld, self.le = [np.ascontiguousarray(a, dtype=float) for a in L_factors]
+        self.w = np.ascontiguousarray(mean_weights, dtype=float)
         self.n = self.md.shape[0]
         if (self.me.shape[0] != self.n - 1 or self.kdd.shape[0] != self.n or self.kd.shape[0] != self.n
                 or self.ld.shape[0] != self.n - 1 or self.w.shape[0] != self.n or self.n < 3):
             raise ValueError("inconsistent fibre matrices")
-        import numpy as np
-
         self.x = np.empty(self.n)
         self.b = np.empty(self.n)
         self.t = np.empty(self.n)
@@ -116,16 +116,7 @@ cdef class FibreLinearAlgebra:
 
 
 def _linalg_error(int info):
-    import numpy as np
-
     return np.linalg.LinAlgError(f"pttrs info {info}")
-
-
-def memoryview_of(a):
-    import numpy as np
-
-    cdef double[::1] view = np.ascontiguousarray(a, dtype=float)
-    return view
 
 
 def track_activation(const double[::1] V, double[::1] V_old, double h, long step, double[::1] best_rate,
