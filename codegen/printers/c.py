@@ -207,6 +207,10 @@ PART_BATCH = 300
 # plan: as tables it compiles in a fraction of the 5.2 s of the straight-line function, gives the same bits,
 # and ran faster in the fibre (a 20 ms fixed-step MURF, 2.37 -> 2.15 s CPU; AMD EPYC, gcc 12)
 SPLIT_LU = 500
+# operations of the one-cell LU (CVODE's Newton matrix) above which the tables serve it too: below, the
+# table form's n == 1 branch calls straight-line scalar code (Shorten's 966 operations: the solve 4.5x
+# faster than the table loop, about 0.3 s more gcc time)
+SPLIT_LU_ONE = 6000
 _INV, _SCALE, _UPDATE = 0, 1, 2  # LU plan operations
 
 
@@ -255,6 +259,7 @@ class KernelSource:
         self._printer = None
         self._defs_by_symbol = None
         self._uses_scratch = False
+        self.lu_one = []  # set by _lu_tables: the straight-line one-cell LU, a scalar block of its own
         self.locals = {}
         for s, _ in ir.assignments:
             self.locals[s] = c_identifier(s.name, taken)
@@ -397,6 +402,7 @@ class KernelSource:
         inter = [(f"out[{k}]", sym) for k, (sym, _) in enumerate(ir.assignments)]
         pv = list(jac.p_values) if jac is not None else []
         ov = list(jac.out_values) if jac is not None else []
+        self.lu_one = []
         lu = self._emit_lu(sig["lu_factor_batch"], sig["lu_solve_batch"])
         if sig["lu_solve_batch"] in lu and not lu[0].startswith("/* LU plan as tables"):
             k = lu.index(sig["lu_solve_batch"])
@@ -411,6 +417,7 @@ class KernelSource:
             (self._emit(sig["rhs_batch"], rhs_b, True), True),
             (self._emit(sig["jac_batch"], jv_b, True), True),
             *lu_blocks,
+            *([(self.lu_one, False)] if self.lu_one else []),
             (self._emit_breakpoints(sig["time_breakpoints"]), False),
             (["/* every named intermediate, in dependency order: what a failure report looks through */"]
              + self._emit(sig["intermediates"], inter, False, attribute="MF_RARELY_CALLED"), False),
@@ -495,6 +502,7 @@ class KernelSource:
             return f"static const int {pre}_{name}[{max(len(values), 1)}] = {{{', '.join(map(str, values or [0]))}}};"
 
         jac_of = [from_jac.get(s, -1) for s in range(nnz)]
+        one = nnz + len(ops) + len(solve) <= SPLIT_LU_ONE
         lines = [f"/* LU plan as tables ({len(ops)} factorisation and {len(solve)} solve operations): "
                  "too long to be straight-line code */",
                  table("lu_jac_of", jac_of), table("lu_is_diag", [int(s in diag) for s in range(nnz)]),
@@ -502,7 +510,10 @@ class KernelSource:
                  table("lu_op_l", [lv for _, _, lv, _ in ops]), table("lu_op_u", [u for *_, u in ops]),
                  table("lu_solve_op", [k for k, *_ in solve]), table("lu_solve_i", [i for _, i, _, _ in solve]),
                  table("lu_solve_slot", [sl for _, _, sl, _ in solve]), table("lu_solve_j", [j for *_, j in solve]),
-                 "", factor_sig, "{",
+                 "", *([f"void {pre}_lu_factor_one(const double g, const double *restrict jv, double *restrict lu);",
+                        f"void {pre}_lu_solve_one(const double *restrict lu, double *restrict x);"] if one else []),
+                 factor_sig, "{",
+                 *([f"    if (n == 1) {{ {pre}_lu_factor_one(gamma[0], jv, lu); return; }}"] if one else []),
                  "    if (n == 1) {  /* one cell (CVODE's Newton matrix): the same operations, no cell loops */",
                  "        const double g = gamma[0];",
                  f"        for (int s = 0; s < {nnz}; ++s) {{",
@@ -542,6 +553,7 @@ class KernelSource:
                  f"        default: for (int c = 0; c < n; ++c) t[c] -= l[c]*u[c]; break;",
                  "        }", "    }", "}", "",
                  solve_sig, "{",
+                 *([f"    if (n == 1) {{ {pre}_lu_solve_one(lu, x); return; }}"] if one else []),
                  "    if (n == 1) {",
                  f"        for (int o = 0; o < {len(solve)}; ++o) {{",
                  f"            const int i = {pre}_lu_solve_i[o], a = {pre}_lu_solve_slot[o];",
@@ -557,6 +569,30 @@ class KernelSource:
                  "        } else {",
                  "            for (int c = 0; c < n; ++c) xi[c] -= a[c]*xj[c];",
                  "        }", "    }", "}", ""]
+        self.lu_one = self._lu_one(nnz, from_jac, diag, ops, solve) if one else []
+        return lines
+
+    def _lu_one(self, nnz, from_jac, diag, ops, solve):
+        """The one-cell factorisation and solve as straight-line scalar code on ``lu`` and ``x`` in place:
+        the table form's operations in its order (the same bits), without its loads of the tables and
+        its branch per operation.  Scalar code is cheap for gcc, unlike the vectorised cell loops; a
+        block of its own (external functions the tables' n == 1 branches call), so that the units are
+        balanced by its scalar cost."""
+        pre = self.prefix
+        lines = [f"void {pre}_lu_factor_one(const double g, const double *restrict jv, double *restrict lu)",
+                 "{"]
+        for s in range(nnz):
+            k = from_jac.get(s)
+            value = (f"1.0 - g*jv[{k}]" if s in diag else f"-g*jv[{k}]") if k is not None else (
+                "1.0" if s in diag else "0.0")
+            lines.append(f"    lu[{s}] = {value};")
+        for kind, t, l, u in ops:
+            lines.append(f"    lu[{t}] = 1.0/lu[{t}];" if kind == _INV else
+                         f"    lu[{t}] *= lu[{u}];" if kind == _SCALE else f"    lu[{t}] -= lu[{l}]*lu[{u}];")
+        lines += ["}", "", f"void {pre}_lu_solve_one(const double *restrict lu, double *restrict x)", "{"]
+        for kind, i, slot, j in solve:
+            lines.append(f"    x[{i}] *= lu[{slot}];" if kind == _SCALE else f"    x[{i}] -= lu[{slot}]*x[{j}];")
+        lines += ["}", ""]
         return lines
 
     def _emit(self, signature, results, batch, attribute=None):
