@@ -24,7 +24,7 @@ def _find_include(*names):
     return None
 
 
-def cvode_extension(abi_dir):
+def cvode_extension(abi_dir, cflags):
     """The optional CVODE + KLU backend, if SUNDIALS (with KLU) is installed (Debian: libsundials-dev)."""
     sundials = _find_include("cvode/cvode.h", "sunlinsol/sunlinsol_klu.h")
     klu = _find_include("suitesparse/klu.h")
@@ -38,12 +38,13 @@ def cvode_extension(abi_dir):
           flush=True)
     return Extension(
         "myoforge.runtime._cvode",
-        ["runtime/_cvode.pyx", "runtime/cvode_solver.c"],
+        ["runtime/_cvode.pyx", "runtime/cvode_solver.c", "runtime/cvode_vector.c"],
         include_dirs=["runtime", abi_dir, sundials, os.path.join(klu, "suitesparse")],
         libraries=["sundials_cvodes" if cvodes else "sundials_cvode", "sundials_nvecserial",
                    "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"],
         define_macros=[("MF_CVODES", "1")] if cvodes else [],
-        extra_compile_args=["-O2"],
+        # the kernels' flags: cvode_vector.c's loops vectorised, no FMA contraction (-ffp-contract=off)
+        extra_compile_args=[*cflags, "-fno-wrapv"],
     )
 
 
@@ -96,7 +97,7 @@ class BuildKernels(build_ext):
         exts.append(Extension(
             "myoforge.runtime._fibre_step", ["runtime/_fibre_step.pyx"], extra_compile_args=["-O2"],
         ))
-        cvode = cvode_extension(abi_dir)
+        cvode = cvode_extension(abi_dir, codegen.build.kernel_cflags())
         if cvode is not None:
             exts.append(cvode)
         exts = cythonize(exts, language_level=3, quiet=True, include_path=[abi_dir],

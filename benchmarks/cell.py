@@ -15,7 +15,9 @@ state's maximum magnitude, as the issue measured Myokit), for
   also cut at the pulse edges.
 
 and myoforge's own CVODE backend (if built), with the kernel's generated sparse
-LU (the default) and with KLU.  Ratios are against Myokit
+LU (the default), the same with SUNDIALS' own serial vector operations in place
+of runtime/cvode_vector.c's (Debian's libsundials is built without
+optimisation), and with KLU.  Ratios are against Myokit
 when it ran, else against the slow baseline.
 """
 from __future__ import annotations
@@ -120,6 +122,8 @@ def main():
     if cvode_available():
         cpu, err, all_stats["cvode"] = run_myoforge("cvode")
         rows.append(("myoforge CVODE + generated sparse LU, in C", cpu, err))
+        cpu, err, all_stats["cvode_sundials_ops"] = run_myoforge("cvode", vector_ops="sundials")
+        rows.append(("  the same, SUNDIALS' own vector operations", cpu, err))
         cpu, err, all_stats["cvode_klu"] = run_myoforge("cvode", linear_solver="klu")
         rows.append(("myoforge CVODE + KLU, in C", cpu, err))
     cpu, err, all_stats["lsoda"] = run_myoforge("lsoda")

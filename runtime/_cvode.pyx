@@ -48,10 +48,25 @@ cdef extern from "cvode_solver.h" nogil:
         mf_lu_factor_batch_fn lu_factor
         mf_lu_solve_batch_fn lu_solve
         int lu_nnz
+        int sundials_vector_ops
     int MF_N_STATS
     int mf_cvode_has_sensitivities()
     int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long *stats,
                        double *t_fail, char *message, int message_len)
+
+cdef extern from "cvode_vector.h" nogil:
+    long mf_vector_ops_check(int n, unsigned long long seed, double *norm_rel)
+
+
+def vector_ops_check(int n, unsigned long long seed=1):
+    """(elements whose bits differ, WRMS norm's relative difference): cvode_vector.c's operations against
+    the serial vector's own on random vectors of length n (see mf_vector_ops_check)."""
+    cdef double rel = 0.0
+    cdef long bad = mf_vector_ops_check(n, seed, &rel)
+    if bad < 0:
+        raise RuntimeError("SUNContext_Create failed")
+    return int(bad), float(rel)
+
 
 STAT_NAMES = ("steps", "rhs_evaluations", "jacobian_evaluations", "lu_factorisations",
               "error_test_failures", "nonlinear_convergence_failures", "segments",
@@ -61,14 +76,17 @@ HAS_SENSITIVITIES = bool(mf_cvode_has_sensitivities())
 
 def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin_inputs, const double[::1] edges,
           const double[::1] t_out, double rtol, const double[::1] atol, double max_step, long max_steps,
-          int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0, sens=None, str linear_solver="lu"):
+          int max_order=0, long jac_eval_frequency=0, long lsetup_frequency=0, sens=None, str linear_solver="lu",
+          str vector_ops="compiled"):
     """Integrate; returns (states at t_out, last state, stats dict, None) or (..., (t_fail, message, bad)),
     bad = (t, state) of the last non-finite right-hand side (or None).
 
     ``sens``: None, or a dict with ``param`` (int per sensitivity: a parameter index, -1 for an initial
     value), ``pbar`` (scales), ``s0`` (n_sens x n, overwritten with the last sensitivities), ``s_out``
     (n_out x n_sens x n, filled), ``staggered`` and ``error_control``: forward sensitivities (CVODES).
-    ``linear_solver``: ``"lu"`` (the kernel's generated sparse LU; KLU where the kernel has none) or ``"klu"``."""
+    ``linear_solver``: ``"lu"`` (the kernel's generated sparse LU; KLU where the kernel has none) or ``"klu"``.
+    ``vector_ops``: ``"compiled"`` (the serial vector's hot operations from cvode_vector.c) or ``"sundials"``
+    (the library's own)."""
     caps = module.c_functions()
     cdef mf_problem pb
     cdef int n = module.N_STATES
@@ -112,6 +130,9 @@ def solve(module, const double[::1] y0, const double[::1] p, u_seg, bint builtin
     pb.lu_factor = <mf_lu_factor_batch_fn>PyCapsule_GetPointer(caps["lu_factor_batch"], b"myoforge.lu_factor_batch") if use_lu else NULL
     pb.lu_solve = <mf_lu_solve_batch_fn>PyCapsule_GetPointer(caps["lu_solve_batch"], b"myoforge.lu_solve_batch") if use_lu else NULL
     pb.lu_nnz = module.LU_NNZ if use_lu else 0
+    if vector_ops not in ("compiled", "sundials"):
+        raise ValueError(f"vector_ops must be 'compiled' or 'sundials', got {vector_ops!r}")
+    pb.sundials_vector_ops = vector_ops == "sundials"
     bad = np.zeros(max(n, 1))
     cdef double[::1] bad_y = bad
     cdef double bad_t = 0.0

@@ -28,8 +28,9 @@ from .results import CellResult
 
 ERROR_CONTROLS = ("mixed", "absolute", "relative")
 BACKENDS = ("auto", "lsoda", "cvode")
-CVODE_OPTIONS = ("max_order", "jac_eval_frequency", "lsetup_frequency", "linear_solver")
+CVODE_OPTIONS = ("max_order", "jac_eval_frequency", "lsetup_frequency", "linear_solver", "vector_ops")
 LINEAR_SOLVERS = ("lu", "klu")
+VECTOR_OPS = ("compiled", "sundials")
 
 
 def default_inputs(kernel: Kernel, parameters=None) -> dict:
@@ -182,6 +183,10 @@ def simulate(
         LU of I - gamma J, made afresh for each gamma, the Jacobian kept as
         CVODE says) or ``"klu"`` (SUNDIALS' KLU on the assembled matrix);
         kernels without an LU plan use KLU.
+        ``vector_ops``: ``"compiled"`` (default: the serial vector's hot
+        operations, the WRMS norm and the linear sums, compiled with the
+        kernels' flags; the same values as SUNDIALS' except the norm's sum,
+        which differs in round-off) or ``"sundials"`` (the library's own).
     sensitivities:
         Names of declared parameters and of states (for their initial values)
         whose forward sensitivities to integrate with the states, on CVODES
@@ -263,6 +268,9 @@ def simulate(
         if key == "linear_solver":
             if value not in LINEAR_SOLVERS:
                 raise ValueError(f"cvode_options['linear_solver'] must be one of {list(LINEAR_SOLVERS)}, got {value!r}")
+        elif key == "vector_ops":
+            if value not in VECTOR_OPS:
+                raise ValueError(f"cvode_options['vector_ops'] must be one of {list(VECTOR_OPS)}, got {value!r}")
         elif isinstance(value, str) or int(value) != value or value < 0:
             raise ValueError(f"cvode_options[{key!r}] must be a non-negative integer, got {value!r}")
     show = progress and sys.stderr.isatty()
@@ -449,7 +457,7 @@ def _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
             kernel.module, np.ascontiguousarray(y), np.ascontiguousarray(p), u_seg, mode == "builtin",
             np.ascontiguousarray(edges, dtype=float), np.ascontiguousarray(t_eval), float(rtol_v[0]),
             np.ascontiguousarray(atol_v), float(max_step), int(max_steps),
-            **{k: (v if k == "linear_solver" else int(v)) for k, v in opts.items()},
+            **{k: (v if k in ("linear_solver", "vector_ops") else int(v)) for k, v in opts.items()},
             sens=sens.arguments(len(t_eval)) if sens is not None else None)
 
     options = dict(options or {})

@@ -29,6 +29,7 @@
 #include <sunmatrix/sunmatrix_sparse.h>
 
 #include "cvode_solver.h"
+#include "cvode_vector.h"
 
 typedef struct {
     mf_rhs_fn rhs;
@@ -222,6 +223,7 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     /* fused vector operations: one pass instead of several for CVODE's
        linear combinations (prediction, correction), fewer calls per step */
     N_VEnableFusedOps_Serial(yv, SUNTRUE);
+    if (!pb->sundials_vector_ops) { mf_fast_vector_ops(yv); mf_fast_vector_ops(atol); }
     for (int i = 0; i < n; ++i) NV_Ith_S(atol, i) = pb->atol[i];
     mem = CVodeCreate(CV_BDF, ctx);
     if (!mem) { snprintf(message, message_len, "CVodeCreate failed"); status = -1; goto done; }

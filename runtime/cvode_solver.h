@@ -51,6 +51,7 @@ typedef struct {
     mf_lu_factor_batch_fn lu_factor;
     mf_lu_solve_batch_fn lu_solve;
     int lu_nnz;
+    int sundials_vector_ops; /* 1: the serial vector's own operations; 0: those of cvode_vector.c */
 } mf_problem;
 
 /* 1 if this build carries forward sensitivities (SUNDIALS' CVODES), else 0 (CVODE). */

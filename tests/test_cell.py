@@ -196,6 +196,37 @@ def test_cvode_newton_systems_on_the_generated_lu_match_klu(kernel):
 
 
 @needs_cvode
+def test_compiled_vector_operations_match_sundials_bit_for_bit():
+    """runtime/cvode_vector.c's replacements of the serial vector's operations against SUNDIALS' own, on
+    random vectors, over the coefficients and aliasings the serial vector treats specially: the same bits
+    everywhere; the WRMS norm (four partial sums) within round-off."""
+    from myoforge.runtime import _cvode
+
+    for n in (1, 2, 3, 4, 5, 7, 56, 1001):
+        bad, norm_rel = _cvode.vector_ops_check(n, seed=n)
+        assert bad == 0, n
+        assert norm_rel <= 4e-15, n
+
+
+@needs_cvode
+def test_cvode_with_compiled_or_sundials_vector_operations(kernel):
+    """Both sets of vector operations integrate the Shorten cell to within 1e-5 of each state's range of the
+    independent reference at rtol 1e-8, with about the same work."""
+    ref = np.load(REFERENCE / "shorten_fast.npz")
+    span = np.ptp(ref["states"], axis=0)
+    span[span == 0] = 1.0
+    work = {}
+    for ops in ("compiled", "sundials"):
+        r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend="cvode",
+                     cvode_options={"vector_ops": ops})
+        assert np.max(np.abs(r.states - ref["states"]) / span) <= 1e-5, ops
+        work[ops] = r.stats["rhs_evaluations"]
+    assert abs(work["compiled"] - work["sundials"]) < 0.1 * work["sundials"]
+    with pytest.raises(ValueError, match="vector_ops"):
+        simulate(kernel, 1.0, backend="cvode", cvode_options={"vector_ops": "fast"})
+
+
+@needs_cvode
 def test_cvode_retries_with_a_fresh_jacobian_after_convergence_failure():
     """The 0D heart model (valves switching with a 1e-5 s relaxation, no event location) stalls
     CVODE's Newton at t ~ 0.5 s with the default Jacobian reuse (Myokit's CVODES stalls at 0.85 s
