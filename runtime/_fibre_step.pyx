@@ -12,7 +12,7 @@ SciPy is needed to build this module.
 import numpy as np
 
 from cpython.pycapsule cimport PyCapsule_GetName, PyCapsule_GetPointer
-from libc.math cimport isfinite
+from libc.math cimport fabs, isfinite
 
 ctypedef void (*pttrs_fn)(int *n, int *nrhs, double *d, double *e, double *b, int *ldb, int *info) noexcept nogil
 ctypedef double (*ddot_fn)(int *n, double *x, int *incx, double *y, int *incy) noexcept nogil
@@ -160,3 +160,96 @@ def track_activation(const double[::1] V, double[::1] V_old, double h, long step
                 peak[i] = V[i]
             V_old[i] = V[i]
     return -1
+
+
+# -- the adaptive run's block schedule (Fibre.run(adaptive=True)) ------------------------------------------------------
+# The NumPy expressions in Fibre.run, one block at a time in C: the same integer decisions and the same doubles.
+
+cdef inline long _grow(long m, long at, const long[::1] levels) noexcept nogil:
+    """Fibre.run's grow(): the longest level, up to the one after ``m``, that divides ``at`` (1 if none does)."""
+    cdef Py_ssize_t nl = levels.shape[0], i = 0, j
+    cdef long best = 1
+    while i < nl and levels[i] < m:  # np.searchsorted(levels, m) (side "left")
+        i += 1
+    if i + 1 < nl - 1:
+        i = i + 1
+    else:
+        i = nl - 1
+    for j in range(i + 1):  # np.maximum.accumulate(np.where(at % levels == 0, levels, 1))[i]
+        if at % levels[j] == 0 and levels[j] > best:
+            best = levels[j]
+    return best
+
+
+def grow_level(long m, long at, const long[::1] levels):
+    """The next step after ``m`` (in dt, one of ``levels``) that starts aligned at tick ``at``."""
+    if levels.shape[0] == 0:
+        raise ValueError("grow_level: no levels")
+    return _grow(m, at, levels)
+
+
+def block_caps(const double[::1] rate, const long[::1] starts, const long[::1] levels, double dv_max, double dt,
+               long[::1] cap):
+    """Each block's longest step: cap[b] = the longest of ``levels`` with L <= dv_max / (dt max|rate|) over the
+    block's nodes (from starts[b] to the next start; the first level if none).  Returns min(cap)."""
+    cdef Py_ssize_t n = rate.shape[0], nb = starts.shape[0], nl = levels.shape[0], b, i, k, stop
+    cdef double fastest, x, r
+    cdef long least = 0
+    if cap.shape[0] != nb or nl == 0 or nb == 0:
+        raise ValueError("block_caps: cap needs one entry per block, and levels must not be empty")
+    for b in range(nb):
+        stop = starts[b + 1] if b + 1 < nb else n
+        if not (0 <= starts[b] < stop <= n):
+            raise ValueError(f"block_caps: block {b} starts at {starts[b]}, not inside [0, {n}) before the next")
+    with nogil:
+        for b in range(nb):
+            stop = starts[b + 1] if b + 1 < nb else n
+            fastest = fabs(rate[starts[b]])
+            for i in range(starts[b] + 1, stop):
+                r = fabs(rate[i])
+                if r > fastest:
+                    fastest = r
+            if not (fastest >= 1e-300):  # np.maximum(..., 1e-300)
+                fastest = 1e-300
+            x = dv_max / (dt * fastest)
+            k = 0
+            while k < nl and levels[k] <= x:  # np.searchsorted(levels, x, side="right")
+                k += 1
+            cap[b] = levels[k - 1 if k > 0 else 0]
+            if b == 0 or cap[b] < least:
+                least = cap[b]
+    return least
+
+
+def schedule_blocks(long end, bint flush, long[::1] level, const long[::1] pend, const long[::1] cap,
+                    const long[::1] levels, const int[::1] seg_start, const int[::1] seg_end, double step_unit,
+                    int[::1] s_out, int[::1] e_out, double[::1] t0_out, double[::1] h_out, long[::1] idx_out):
+    """One tick of the adaptive run's block schedule.  A block is due if ``flush``, if its step ends at ``end``
+    (end % level == 0) or if its wait outgrew its cap (end - pend > cap).  The due blocks with a pending reaction
+    (pend < end) are written to the out arrays: cells [s_out, e_out), from t0_out = pend step_unit over h_out =
+    (end - pend) step_unit, and their block index.  Every due block's level becomes min(grow(level, end), cap), or
+    1 where its cap is 1.  Returns (due blocks, segments written)."""
+    cdef Py_ssize_t nb = level.shape[0], b, m = 0, n_due = 0
+    cdef long g
+    if not (pend.shape[0] == nb and cap.shape[0] == nb and seg_start.shape[0] == nb and seg_end.shape[0] == nb
+            and s_out.shape[0] >= nb and e_out.shape[0] >= nb and t0_out.shape[0] >= nb and h_out.shape[0] >= nb
+            and idx_out.shape[0] >= nb and levels.shape[0] > 0):
+        raise ValueError(f"schedule_blocks: arrays must have {nb} blocks and levels must not be empty")
+    with nogil:
+        for b in range(nb):
+            if not (flush or end % level[b] == 0 or end - pend[b] > cap[b]):
+                continue
+            n_due += 1
+            if pend[b] < end:
+                s_out[m] = seg_start[b]
+                e_out[m] = seg_end[b]
+                t0_out[m] = <double>pend[b] * step_unit
+                h_out[m] = <double>(end - pend[b]) * step_unit
+                idx_out[m] = b
+                m += 1
+            if cap[b] > 1:
+                g = _grow(level[b], end, levels)
+                level[b] = g if g < cap[b] else cap[b]
+            else:
+                level[b] = 1
+    return n_due, m

@@ -636,6 +636,14 @@ class Fibre:
             starts = seg_start.astype(np.int64)
             lazy = [0, 0]  # block reactions done, block reactions deferred
 
+            compiled_schedule = self._linalg is not None  # the schedule below in C, the NumPy code the reference
+            if compiled_schedule:
+                from ._fibre_step import block_caps, grow_level, schedule_blocks
+
+                nb = len(bounds)
+                s_out, e_out = np.empty(nb, np.intc), np.empty(nb, np.intc)
+                t0_out, h_out, idx_out = np.empty(nb), np.empty(nb), np.empty(nb, np.int64)
+
             def react_blocks(due, to):
                 """The reactions of the blocks ``due`` (indices) from their pending starts to tick ``to``, one call.
                 Step lengths are whole ticks times dt, so that equal steps are equal to the bit and a block keeps
@@ -719,12 +727,24 @@ class Fibre:
                 if U[self.iu, self.stim_node] != 0.0 or stim_on(t + 0.5 * h + lead) or stim_on(t - dt):
                     cap[stim_block] = level[stim_block] = 1
                 flush = mult > 1 or end % every_murf == 0 or end == n_steps
-                due = np.ones(len(bounds), bool) if flush else \
-                    (end % level == 0) | (end - pend > cap)
-                lazy[1] += len(bounds) - int(due.sum())
-                due = np.flatnonzero(due)
-                react_blocks(due, end)
-                level[due] = np.where(cap[due] > 1, np.minimum(grow(level[due], end), cap[due]), 1)
+                if compiled_schedule:  # the same decisions as the NumPy lines below, in one call
+                    n_due, m = schedule_blocks(end, flush, level, pend, cap, level_arr, seg_start, seg_end, dt / ft,
+                                               s_out, e_out, t0_out, h_out, idx_out)
+                    lazy[1] += len(bounds) - n_due
+                    if m:
+                        fail = stepper.advance_segments(s_out[:m], e_out[:m], t0_out[:m], h_out[:m], Y, P, U,
+                                                        nsub=self.reaction_substeps)
+                        if fail is not None:
+                            raise self._node_failure(fail[0], fail[1], Y, P, U, "try a smaller dt or dt_max")
+                        pend[idx_out[:m]] = end
+                        lazy[0] += m
+                else:
+                    due = np.ones(len(bounds), bool) if flush else \
+                        (end % level == 0) | (end - pend > cap)
+                    lazy[1] += len(bounds) - int(due.sum())
+                    due = np.flatnonzero(due)
+                    react_blocks(due, end)
+                    level[due] = np.where(cap[due] > 1, np.minimum(grow(level[due], end), cap[due]), 1)
             elif not strang:
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
                 self._react(stepper, t / ft, h / ft, Y, P, U)
@@ -780,7 +800,10 @@ class Fibre:
                 above = now_above
                 prev_rate = rate
                 np.maximum(peak, Vd, out=peak)
-            if adaptive:  # each block's longest step from its fastest node; the diffusion's from the fastest
+            if adaptive and compiled_schedule:  # the NumPy lines below, in one call
+                mult = grow_level(mult, end, level_arr) if block_caps(rate, starts, level_arr, dv_max, dt, cap) >= \
+                    max_mult else 1
+            elif adaptive:  # each block's longest step from its fastest node; the diffusion's from the fastest
                 fastest = np.maximum(np.maximum.reduceat(np.abs(rate), starts), 1e-300)
                 cap = level_arr[np.maximum(np.searchsorted(level_arr, dv_max / (dt * fastest), side="right") - 1, 0)]
                 mult = int(grow(mult, end)) if cap.min() >= max_mult else 1
