@@ -684,8 +684,9 @@ class Fibre:
 
         firing_list, pulse_list = firing.tolist(), pulse_ticks.tolist()
 
-        def stim_on(tm):
-            j = bisect.bisect_right(firing_list, tm) - 1
+        def stim_on(tm, before=0.0):
+            """Whether ``tm`` lies in ``[t_k - before, t_k + stimulus_duration)`` of a pulse t_k."""
+            j = bisect.bisect_right(firing_list, tm + before) - 1
             return j >= 0 and tm < firing_list[j] + pr.stimulus_duration
 
         strang = self.splitting == "strang"
@@ -724,7 +725,11 @@ class Fibre:
                 # a block reacts now if it is excited, if its wait is over, at a recording time or before a
                 # long step; else its reaction waits (the diffusion steps go on)
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
-                if U[self.iu, self.stim_node] != 0.0 or stim_on(t + 0.5 * h + lead) or stim_on(t - dt):
+                # at dt from ``lead`` before the pulse to dt after it: the whole window, so that no pending
+                # (delayed) reaction of the block spans the pulse's start and integrates the stimulus from
+                # before it (with a window [t_k - lead, t_k - lead + stimulus_duration) ∪ pulse, a lead
+                # longer than the pulse left a gap, and the A at the stimulated node 11 % off)
+                if stim_on(t + 0.5 * h, before=lead) or stim_on(t - dt):
                     cap[stim_block] = level[stim_block] = 1
                 flush = mult > 1 or end % every_murf == 0 or end == n_steps
                 if compiled_schedule:  # the same decisions as the NumPy lines below, in one call

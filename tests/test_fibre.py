@@ -398,12 +398,17 @@ def test_converged_conduction_velocities_are_pinned_to_their_documented_digits(s
 
 # -- multirate steps at rest (speed issue, item 1) ------------------------------------------------------
 
-def test_adaptive_steps_keep_the_murf_within_the_fixed_steps_accuracy():
+@pytest.mark.parametrize("lead", [0.05, 0.5])
+def test_adaptive_steps_keep_the_murf_within_the_fixed_steps_accuracy(lead):
     """A centre-stimulated MURF (8 mm, two pulses 30 ms apart, 60 ms): with adaptive steps the A_1 and A_2
     of every node every 1 ms stay within 0.5 % of their range of the fixed-step run, the CV within 0.5 %,
-    the recording grid is the same, and far fewer cell right-hand sides are evaluated."""
+    the recording grid is the same, and far fewer cell right-hand sides are evaluated.  Also with a lead
+    longer than the pulse (0.1 ms), where the stimulated block once went back to long steps between
+    ``lead`` before the pulse and the pulse, and its delayed reaction then integrated the stimulus from
+    before the pulse (the stimulated node's A 11 % off on the 40 Hz MURF)."""
     p = FibreParameters(length=8.0, dx=0.0625, stimulus_node="centre")
-    runs = {a: Fibre(FAST, p).run(60.0, firing_times=(0.5, 30.5), dt_record=1.0, adaptive=a) for a in (False, True)}
+    runs = {a: Fibre(FAST, p).run(60.0, firing_times=(0.5, 30.5), dt_record=1.0, adaptive=a, lead=lead)
+            for a in (False, True)}
     fixed, ad = runs[False], runs[True]
     assert np.array_equal(fixed.t_murf, ad.t_murf) and np.array_equal(fixed.t, ad.t)
     for name, a in fixed.murf.items():
