@@ -180,13 +180,17 @@ def main():
     ap.add_argument("--murf-ms", type=float, default=500.0, help="length of the MURF trains (default 500)")
     ap.add_argument("--murf-repeat", type=int, default=1,
                     help="run fixed and adaptive this many times, alternating, and report the least CPU of each")
+    ap.add_argument("--heun-ms", type=float, default=None,
+                    help="how long the MURFs' Heun runs are (default: the train's length, at most 50 ms; "
+                         "its error is comparable with the others' only at the full length)")
     ap.add_argument("--work-precision", action="store_true",
                     help="also: CV error against a dt-converged reference vs CPU time, for several splittings and dt")
     args = ap.parse_args()
     pinned = pin_one_core()
     if args.murf:
         print(f"{'pinned to one core' if pinned else 'not pinned'}")
-        murf_trains(args.murf_ms, heun_ms=min(args.murf_ms, 50.0), repeat=max(args.murf_repeat, 1))
+        heun_ms = args.heun_ms if args.heun_ms is not None else min(args.murf_ms, 50.0)
+        murf_trains(args.murf_ms, heun_ms=min(heun_ms, args.murf_ms), repeat=max(args.murf_repeat, 1))
         return
     duration = 8.0 if args.quick else 30.0
     nodes = 513
