@@ -121,6 +121,7 @@ def murf_trains(duration, heun_ms, repeat=1):
     print("| model, train | scheme | CPU s | x fixed | A_1 err % | A_2 err % | CV err % |")
     print("|---|---|---|---|---|---|---|")
     notes = []
+    where = []  # the same errors without the stimulated node, and of the fibre-mean A
     for model, hz in (("shorten_slow", 10.0), ("shorten_fast", 40.0)):
         firing = tuple(np.arange(0.0, duration, 1000.0 / hz) + 0.5)
 
@@ -158,6 +159,11 @@ def murf_trains(duration, heun_ms, repeat=1):
             else:
                 base = ref.murf
             errs = [100 * np.max(np.abs(r.murf[n] - base[n])) / (base[n].max() - base[n].min()) for n in base]
+            off = np.arange(p.n_nodes()) != r.stimulus_node
+            rest = [100 * np.max(np.abs(r.murf[n] - base[n])[:, off]) / (base[n].max() - base[n].min()) for n in base]
+            mean = [100 * np.max(np.abs(r.murf[n].mean(axis=1) - base[n].mean(axis=1)))
+                    / np.ptp(base[n].mean(axis=1)) for n in base]
+            where.append(f"| {model} {hz:g} Hz | {label} | {rest[0]:.3f} | {rest[1]:.3f} | {mean[0]:.3f} | {mean[1]:.3f} |")
             try:
                 cv = 100 * (r.conduction_velocity() / ref.conduction_velocity() - 1)
             except ValueError:
@@ -168,6 +174,13 @@ def murf_trains(duration, heun_ms, repeat=1):
         vs = [100 * np.max(np.abs(ad.murf[n] - fx.murf[n])) / (fx.murf[n].max() - fx.murf[n].min()) for n in fx.murf]
         notes.append(f"{model} {hz:g} Hz: adaptive against fixed dt 0.01: A_1 {vs[0]:.3f} %, A_2 {vs[1]:.3f} % of "
                      f"range, CV {100 * (ad.conduction_velocity() / fx.conduction_velocity() - 1):+.4f} %")
+    print()
+    print("Where the errors are: the same maxima without the stimulated node, and the error of the fibre-mean A "
+          "(% of its range)")
+    print("| model, train | scheme | A_1 err % off the stimulated node | A_2 | fibre-mean A_1 err % | A_2 |")
+    print("|---|---|---|---|---|---|")
+    for line in where:
+        print(line)
     for line in notes:
         print(line)
 
