@@ -336,6 +336,34 @@ class FibreResult:
                             lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta, default=float)), **arrays))
 
 
+# -- the adaptive run's block schedule, in NumPy: the reference of _fibre_step's block_caps, grow_level and
+# schedule_blocks (Fibre.run uses these where the compiled step is not built; tests/test_fibre.py compares)
+
+
+def grow_step(m, at, levels):
+    """The next longer step after ``m`` (in dt, from the sorted array ``levels``; an array or a number) that
+    starts aligned at tick ``at``: the longest level up to the one after ``m`` that divides ``at``."""
+    aligned_upto = np.maximum.accumulate(np.where(at % levels == 0, levels, 1))
+    return aligned_upto[np.minimum(np.searchsorted(levels, m) + 1, len(levels) - 1)]
+
+
+def block_caps_reference(rate, starts, levels, dv_max, dt):
+    """Each block's longest step (blocks from ``starts``): the longest level L with L dt max|rate| <= dv_max."""
+    fastest = np.maximum(np.maximum.reduceat(np.abs(rate), starts), 1e-300)
+    return levels[np.maximum(np.searchsorted(levels, dv_max / (dt * fastest), side="right") - 1, 0)]
+
+
+def due_blocks(end, flush, level, pend, cap):
+    """Indices of the blocks that react at tick ``end``: all if ``flush``, else those whose step ends there
+    or whose wait since ``pend`` outgrew their cap."""
+    return np.flatnonzero(np.ones(len(level), bool) if flush else (end % level == 0) | (end - pend > cap))
+
+
+def next_levels(level, cap, end, levels):
+    """The due blocks' next step: one level longer where the tick allows, at most ``cap``; dt where cap is 1."""
+    return np.where(cap > 1, np.minimum(grow_step(level, end, levels), cap), 1)
+
+
 class Fibre:
     """A fibre of ``kernel`` cells (bundled name, module or :class:`Kernel`) on a uniform 1D grid.
 
@@ -598,11 +626,6 @@ class Fibre:
 
         level_arr = np.array(levels, dtype=np.int64)
 
-        def grow(m, at):
-            """The next longer step after ``m`` (steps in dt, from ``levels``; an array or a number) that starts
-            aligned at tick ``at``: the longest level up to the one after ``m`` that divides ``at``."""
-            aligned_upto = np.maximum.accumulate(np.where(at % level_arr == 0, level_arr, 1))
-            return aligned_upto[np.minimum(np.searchsorted(level_arr, m) + 1, len(levels) - 1)]
         # tick (multiple of dt) of each pulse start: steps from ``lead`` before it are dt again
         pulse_ticks = np.floor((firing - lead) / dt + 1e-9).astype(np.int64) if adaptive else np.zeros(0, np.int64)
         ns, n = k.n_states, self.n
@@ -744,12 +767,10 @@ class Fibre:
                         pend[idx_out[:m]] = end
                         lazy[0] += m
                 else:
-                    due = np.ones(len(bounds), bool) if flush else \
-                        (end % level == 0) | (end - pend > cap)
-                    lazy[1] += len(bounds) - int(due.sum())
-                    due = np.flatnonzero(due)
+                    due = due_blocks(end, flush, level, pend, cap)
+                    lazy[1] += len(bounds) - len(due)
                     react_blocks(due, end)
-                    level[due] = np.where(cap[due] > 1, np.minimum(grow(level[due], end), cap[due]), 1)
+                    level[due] = next_levels(level[due], cap[due], end, level_arr)
             elif not strang:
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
                 self._react(stepper, t / ft, h / ft, Y, P, U)
@@ -809,9 +830,8 @@ class Fibre:
                 mult = grow_level(mult, end, level_arr) if block_caps(rate, starts, level_arr, dv_max, dt, cap) >= \
                     max_mult else 1
             elif adaptive:  # each block's longest step from its fastest node; the diffusion's from the fastest
-                fastest = np.maximum(np.maximum.reduceat(np.abs(rate), starts), 1e-300)
-                cap = level_arr[np.maximum(np.searchsorted(level_arr, dv_max / (dt * fastest), side="right") - 1, 0)]
-                mult = int(grow(mult, end)) if cap.min() >= max_mult else 1
+                cap = block_caps_reference(rate, starts, level_arr, dv_max, dt)
+                mult = int(grow_step(mult, end, level_arr)) if cap.min() >= max_mult else 1
             tick = end
             step += 1
             end_step = end

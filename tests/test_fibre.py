@@ -491,13 +491,10 @@ def test_the_compiled_block_schedule_makes_the_numpy_decisions():
     expressions they replace, on random rates, levels, waits and ticks (edge cases: zero rates, waits beyond
     the cap, ticks that no level divides)."""
     from myoforge.runtime._fibre_step import block_caps, grow_level, schedule_blocks
+    from myoforge.runtime.fibre import block_caps_reference, due_blocks, grow_step, next_levels
 
     rng = np.random.default_rng(7)
     levels = np.array([1, 2, 4, 5, 10, 20, 25, 50], np.int64)
-
-    def grow(m, at):
-        aligned_upto = np.maximum.accumulate(np.where(at % levels == 0, levels, 1))
-        return aligned_upto[np.minimum(np.searchsorted(levels, m) + 1, len(levels) - 1)]
 
     n, dt, dv_max = 200, 0.01, 0.25
     starts = np.array([0, 16, 48, 80, 112, 144, 176], np.int64)
@@ -510,12 +507,11 @@ def test_the_compiled_block_schedule_makes_the_numpy_decisions():
             rate[:] = 0.0
         cap = np.zeros(nb, np.int64)
         least = block_caps(rate, starts, levels, dv_max, dt, cap)
-        fastest = np.maximum(np.maximum.reduceat(np.abs(rate), starts), 1e-300)
-        want = levels[np.maximum(np.searchsorted(levels, dv_max / (dt * fastest), side="right") - 1, 0)]
+        want = block_caps_reference(rate, starts, levels, dv_max, dt)
         assert np.array_equal(cap, want) and least == want.min()
         end = int(rng.integers(1, 5000))
         m_now = int(rng.choice(levels))
-        assert grow_level(m_now, end, levels) == grow(m_now, end)
+        assert grow_level(m_now, end, levels) == grow_step(m_now, end, levels)
         level = rng.choice(levels, nb).astype(np.int64)
         pend = end - rng.integers(0, 80, nb)
         flush = bool(trial % 11 == 0)
@@ -524,13 +520,13 @@ def test_the_compiled_block_schedule_makes_the_numpy_decisions():
         level_c = level.copy()
         n_due, m = schedule_blocks(end, flush, level_c, pend, cap, levels, starts.astype(np.intc), ends, 0.01,
                                    *out)
-        due = np.flatnonzero(np.ones(nb, bool) if flush else (end % level == 0) | (end - pend > cap))
+        due = due_blocks(end, flush, level, pend, cap)
         go = due[pend[due] < end]
         assert n_due == len(due) and m == len(go)
         assert np.array_equal(out[4][:m], go) and np.array_equal(out[0][:m], starts[go])
         assert np.array_equal(out[1][:m], ends[go])
         assert np.array_equal(out[2][:m], pend[go] * 0.01) and np.array_equal(out[3][:m], (end - pend[go]) * 0.01)
-        level[due] = np.where(cap[due] > 1, np.minimum(grow(level[due], end), cap[due]), 1)
+        level[due] = next_levels(level[due], cap[due], end, levels)
         assert np.array_equal(level_c, level)
     with pytest.raises(ValueError, match="one entry per block"):
         block_caps(np.zeros(n), starts, levels, dv_max, dt, np.zeros(3, np.int64))
