@@ -2,8 +2,9 @@
 
    A Shorten cell spends about half of CVODE's time in the serial vector's operations on its 56 states
    (benchmarks/cell.py under perf): the WRMS norm, the linear sums of the Nordsieck prediction and the
-   fused linear combinations.  The distribution's libsundials is built for any x86-64 at -O2, so these
-   loops run one element at a time, and the norm's sum waits on one addition per element.  SUNDIALS lets
+   fused linear combinations.  Debian's libsundials 6.4.1 is built without optimisation (its
+   N_VProd_Serial keeps every value on the stack), so these loops run one element at a time, through
+   memory, and the norm's sum waits on one addition per element.  SUNDIALS lets
    a vector's operations be replaced (the ops table of N_Vector); `mf_fast_vector_ops` replaces these
    few in a serial vector's table, and every clone CVODE makes of that vector inherits them.
 
@@ -153,7 +154,7 @@ void mf_fast_vector_ops(N_Vector v)
 }
 
 /* ------------------------------------------------------------------------------------------------
-   Self-check against the serial vector's own operations (tests/test_cvode.py): every replaced
+   Self-check against the serial vector's own operations (tests/test_cell.py): every replaced
    operation on the same inputs, over the coefficient cases the serial vector treats specially (1,
    -1, a == b, a == -b, 0) and the aliasings CVODE uses (z = x, z = y, Z = Y).  Returns the number of
    elements whose bits differ; *norm_rel gets the largest relative difference of the WRMS norm. */

@@ -173,21 +173,24 @@ def test_cvode_options(kernel):
         simulate(kernel, 1.0, backend="lsoda", cvode_options={"max_order": 2})
 
 
+def _cvode_against_the_reference(kernel, **options):
+    """CVODE with ``cvode_options`` on Shorten fast at rtol 1e-8: asserts every state within 1e-5 of its range
+    of the independent reference (libcellml + Radau); returns the run's stats."""
+    ref = np.load(REFERENCE / "shorten_fast.npz")
+    span = np.ptp(ref["states"], axis=0)
+    span[span == 0] = 1.0
+    r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend="cvode",
+                 cvode_options=options)
+    assert np.max(np.abs(r.states - ref["states"]) / span) <= 1e-5, options
+    return r.stats
+
+
 @needs_cvode
 def test_cvode_newton_systems_on_the_generated_lu_match_klu(kernel):
     """CVODE's Newton systems solved with the kernel's own sparse LU (the default) or with KLU: both within
     1e-5 of each state's range of the independent reference (libcellml + Radau) at rtol 1e-8, with about the
     same work (a wrong factor or solve would show as many more right-hand sides and Newton failures)."""
-    ref = np.load(REFERENCE / "shorten_fast.npz")
-    span = np.ptp(ref["states"], axis=0)
-    span[span == 0] = 1.0
-    runs = {}
-    for ls in ("lu", "klu"):
-        r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend="cvode",
-                     cvode_options={"linear_solver": ls})
-        assert np.max(np.abs(r.states - ref["states"]) / span) <= 1e-5, ls
-        runs[ls] = r.stats
-    lu, klu = runs["lu"], runs["klu"]
+    lu, klu = (_cvode_against_the_reference(kernel, linear_solver=ls) for ls in ("lu", "klu"))
     assert 0 < lu["jacobian_evaluations"] <= lu["lu_factorisations"]
     assert lu["rhs_evaluations"] < 1.2 * klu["rhs_evaluations"]
     assert lu["nonlinear_convergence_failures"] <= klu["nonlinear_convergence_failures"] + 10
@@ -212,15 +215,8 @@ def test_compiled_vector_operations_match_sundials_bit_for_bit():
 def test_cvode_with_compiled_or_sundials_vector_operations(kernel):
     """Both sets of vector operations integrate the Shorten cell to within 1e-5 of each state's range of the
     independent reference at rtol 1e-8, with about the same work."""
-    ref = np.load(REFERENCE / "shorten_fast.npz")
-    span = np.ptp(ref["states"], axis=0)
-    span[span == 0] = 1.0
-    work = {}
-    for ops in ("compiled", "sundials"):
-        r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend="cvode",
-                     cvode_options={"vector_ops": ops})
-        assert np.max(np.abs(r.states - ref["states"]) / span) <= 1e-5, ops
-        work[ops] = r.stats["rhs_evaluations"]
+    work = {ops: _cvode_against_the_reference(kernel, vector_ops=ops)["rhs_evaluations"]
+            for ops in ("compiled", "sundials")}
     assert abs(work["compiled"] - work["sundials"]) < 0.1 * work["sundials"]
     with pytest.raises(ValueError, match="vector_ops"):
         simulate(kernel, 1.0, backend="cvode", cvode_options={"vector_ops": "fast"})
