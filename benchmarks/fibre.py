@@ -129,14 +129,16 @@ def murf_trains(duration, heun_ms, repeat=1):
             t0 = time.process_time()
             r = Fibre(model, p, dt=dt, **{k: v for k, v in kw.items() if k in ("reaction", "reaction_substeps")}).run(
                 span, firing_times=[f for f in firing if f < span], dt_record=1.0,
-                **{k: v for k, v in kw.items() if k in ("adaptive", "dv_max")})
+                **{k: v for k, v in kw.items() if k in ("adaptive", "dv_max", "dt_stimulated")})
             return r, time.process_time() - t0
 
         ref, _ = go(dt=0.005)
         ref_short = None
         rows = [("fixed dt 0.01", *go()), ("adaptive", *go(adaptive=True))]
-        # a looser V bound than the default 0.25 mV: what it saves, and what it costs in error
-        extra = [("adaptive, dv_max 0.5 mV", *go(adaptive=True, dv_max=0.5))]
+        # the default before session 16 (a tighter V bound), and the stimulated block with the resting blocks'
+        # long steps between pulses (what its short steps, dt_stimulated, buy)
+        extra = [("adaptive, dv_max 0.25 mV", *go(adaptive=True, dv_max=0.25)),
+                 ("adaptive, dt_stimulated 0.5 ms", *go(adaptive=True, dt_stimulated=0.5))]
         for _ in range(repeat - 1):  # the least CPU of ``repeat`` runs each, alternating (noisy hosts)
             for i, kw in enumerate(({}, {"adaptive": True})):
                 r_again, cpu_again = go(**kw)

@@ -565,8 +565,8 @@ class Fibre:
     # -- driver -------------------------------------------------------------
     def run(self, duration: float, *, firing_times=(0.0,), dt_record: float = 0.1, dt_murf: float = 1.0,
             probes=(), y0=None, activation_threshold: float = -20.0, progress: bool = False,
-            adaptive: bool = False, dt_max: float = 0.5, dv_max: float = 0.25,
-            lead: float = 0.05) -> FibreResult:
+            adaptive: bool = False, dt_max: float = 0.5, dv_max: float = 0.5,
+            lead: float = 0.05, dt_stimulated: float = 0.05) -> FibreResult:
         """Simulate ``duration`` ms; the stimulated node gets a pulse at each of ``firing_times``.
 
         ``adaptive``: multirate in time.  The nodes are cut into blocks (2 x ``block`` nodes); each block's
@@ -575,9 +575,11 @@ class Fibre:
         one divisor at a time while that holds, and ``dt`` again as soon as an upstroke or the foot of an
         approaching wave raises |dV/dt| (checked after every ``dt``).  A waiting block's reaction is done in
         one step at the end of its wait (Godunov splitting with the diffusion steps in between), and every
-        block reacts at every recording time.  While no node moves (all blocks at the longest step), the
-        diffusion steps are as long too.  The stimulated block has steps of ``dt`` from ``lead`` ms before
-        each pulse to ``dt`` after it, and the stimulated node lies inside its block, not on an edge.
+        block reacts at every recording time.  The stimulated block has steps of ``dt`` from ``lead`` ms before
+        each pulse to ``dt`` after it and at most ``dt_stimulated`` between pulses (its node, driven far above
+        the others by the pulse, has slow states the dV/dt bound does not see), and the stimulated node lies
+        inside its block, not on an edge.  While no node moves (all other blocks at the longest step), the
+        diffusion steps are as long as the stimulated block's.
         docs/fibre.md has the error and cost of a looser ``dv_max``.  Needs Godunov splitting, implicit
         Euler diffusion and an implicit reaction (SDIRK2, L-stable, or backward Euler).
 
@@ -616,6 +618,7 @@ class Fibre:
             _check_number("dt_max", dt_max, positive=True)
             _check_number("dv_max", dv_max, positive=True)
             _check_number("lead", lead, nonnegative=True)
+            _check_number("dt_stimulated", dt_stimulated, positive=True)
         # step lengths (in dt) that divide the recording intervals, so that steps of one length tile them
         # exactly and a block keeps one step length (and its Jacobian) for as long as it rests
         base = math.gcd(every, every_murf)
@@ -623,6 +626,8 @@ class Fibre:
         if not adaptive:
             levels = [1]
         max_mult = levels[-1]
+        # the stimulated block's longest step between pulses, and so the longest diffusion step
+        stim_level = max(d for d in levels if d * dt <= dt_stimulated * (1 + 1e-9) or d == 1)
 
         level_arr = np.array(levels, dtype=np.int64)
 
@@ -745,8 +750,8 @@ class Fibre:
             sync = (end % every == 0 or end % every_murf == 0 or end == n_steps or bool(probes))
             c0 = clock()
             if adaptive:
-                # a block reacts now if it is excited, if its wait is over, at a recording time or before a
-                # long step; else its reaction waits (the diffusion steps go on)
+                # a block reacts now if it is excited, if its wait is over or at a recording time; else its
+                # reaction waits (the diffusion steps go on, of dt or longer)
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
                 # at dt from ``lead`` before the pulse to dt after it: the whole window, so that no pending
                 # (delayed) reaction of the block spans the pulse's start and integrates the stimulus from
@@ -754,7 +759,7 @@ class Fibre:
                 # longer than the pulse left a gap, and the A at the stimulated node 11 % off)
                 if stim_on(t + 0.5 * h, before=lead) or stim_on(t - dt):
                     cap[stim_block] = level[stim_block] = 1
-                flush = mult > 1 or end % every_murf == 0 or end == n_steps
+                flush = end % every_murf == 0 or end == n_steps
                 if compiled_schedule:  # the same decisions as the NumPy lines below, in one call
                     n_due, m = schedule_blocks(end, flush, level, pend, cap, level_arr, seg_start, seg_end, dt / ft,
                                                s_out, e_out, t0_out, h_out, idx_out)
@@ -826,12 +831,18 @@ class Fibre:
                 above = now_above
                 prev_rate = rate
                 np.maximum(peak, Vd, out=peak)
-            if adaptive and compiled_schedule:  # the NumPy lines below, in one call
-                mult = grow_level(mult, end, level_arr) if block_caps(rate, starts, level_arr, dv_max, dt, cap) >= \
-                    max_mult else 1
-            elif adaptive:  # each block's longest step from its fastest node; the diffusion's from the fastest
-                cap = block_caps_reference(rate, starts, level_arr, dv_max, dt)
-                mult = int(grow_step(mult, end, level_arr)) if cap.min() >= max_mult else 1
+            if adaptive:
+                # each block's longest step from its fastest node; the diffusion's: longer than dt only while every
+                # block could take the longest step, and at most the stimulated block's
+                if compiled_schedule:  # block_caps_reference and grow_step, in C
+                    least = block_caps(rate, starts, level_arr, dv_max, dt, cap)
+                    grown = grow_level(mult, end, level_arr) if least >= max_mult else 1
+                else:
+                    cap = block_caps_reference(rate, starts, level_arr, dv_max, dt)
+                    grown = int(grow_step(mult, end, level_arr)) if cap.min() >= max_mult else 1
+                if cap[stim_block] > stim_level:
+                    cap[stim_block] = stim_level
+                mult = min(grown, stim_level)
             tick = end
             step += 1
             end_step = end
@@ -885,7 +896,7 @@ class Fibre:
                     "sigma_i": pr.sigma_i, "sigma_e": pr.sigma_e, "stimulus_current": pr.stimulus_current,
                     "stimulus_duration": pr.stimulus_duration, "duration": duration, "adaptive": bool(adaptive)}
         if adaptive:
-            settings.update(dt_max=max_mult * dt, dv_max=dv_max, lead=lead)
+            settings.update(dt_max=max_mult * dt, dv_max=dv_max, lead=lead, dt_stimulated=stim_level * dt)
         return FibreResult(
             model=k.name, x=self.x, t=np.array(rec_t), V=np.array(rec_V), phi_e=np.array(rec_phi),
             t_murf=np.array(murf_t), murf={name: np.array([m[i] for m in murf]) for i, name in enumerate(self.roles.recorded)},

@@ -427,6 +427,26 @@ def test_adaptive_steps_keep_the_murf_within_the_fixed_steps_accuracy(lead):
         Fibre(FAST, p, splitting="strang").run(2.0, adaptive=True)
 
 
+def test_the_stimulated_blocks_short_steps_keep_its_node_on_the_fixed_step():
+    """The pulse drives the stimulated node far above the others (65 mV against 32), and its slow states then
+    relax in ways the dV/dt bound does not see: with that block's steps as long as the resting blocks' (0.5 ms)
+    between pulses, its A drifted from the fixed step's pulse by pulse (0.41 % of their range on the 500 ms,
+    40 Hz MURF, the largest difference on the fibre).  With at most ``dt_stimulated`` (0.05 ms) there, it stays
+    on the fixed step's (4 pulses, 8 mm: 0.02 % against 0.19 %)."""
+    p = FibreParameters(length=8.0, dx=0.0625, stimulus_node="centre")
+    firing = (0.5, 25.5, 50.5, 75.5)
+    fixed = Fibre(FAST, p).run(100.0, firing_times=firing, dt_record=1.0)
+    s = fixed.stimulus_node
+
+    def error_at_the_stimulated_node(**kw):
+        ad = Fibre(FAST, p).run(100.0, firing_times=firing, dt_record=1.0, adaptive=True, **kw)
+        assert ad.settings["dt_stimulated"] == pytest.approx(kw.get("dt_stimulated", 0.05))
+        return max(np.max(np.abs(ad.murf[n][:, s] - a[:, s])) / np.ptp(a) for n, a in fixed.murf.items())
+
+    assert error_at_the_stimulated_node() < 0.0006
+    assert error_at_the_stimulated_node(dt_stimulated=0.5) > 0.0015  # what the short steps there remove
+
+
 def test_a_centre_stimulated_cv_is_the_end_stimulated_cv_over_the_same_distances():
     """The issue saw a centre-stimulated fibre report a CV 2.4 % below the end-stimulated one.  The default
     window is 1/4 to 3/4 of the way to the far end, so a centre stimulus measures half as far from the
