@@ -578,8 +578,8 @@ class Fibre:
         block reacts at every recording time.  The stimulated block has steps of ``dt`` from ``lead`` ms before
         each pulse to ``dt`` after it and at most ``dt_stimulated`` between pulses (its node, driven far above
         the others by the pulse, has slow states the dV/dt bound does not see), and the stimulated node lies
-        inside its block, not on an edge.  While no node moves (all other blocks at the longest step), the
-        diffusion steps are as long as the stimulated block's.
+        inside its block, not on an edge.  While no node moves (every block's nodes would allow the longest
+        step), the diffusion steps are as long as the stimulated block's, and the blocks wait across them.
         docs/fibre.md has the error and cost of a looser ``dv_max``.  Needs Godunov splitting, implicit
         Euler diffusion and an implicit reaction (SDIRK2, L-stable, or backward Euler).
 
