@@ -187,6 +187,36 @@ def murf_trains(duration, heun_ms, repeat=1):
         print(line)
 
 
+def reaction_against_splitting(duration):
+    """Whether a more accurate reaction step brings the fast MURF (40 Hz, centre stimulus) closer to the
+    fine references: SDIRK2 with one step per dt = 0.01, with 4 sub-steps, and Heun with 40, each against
+    fixed-step runs at dt 0.005 and 0.0025 (all Godunov; the maximum over nodes and 1-ms samples of
+    |A_1 - A_1,ref| / range).  If the reaction step's error mattered, the sub-stepped runs would be closer."""
+    from myoforge.runtime.fibre import Fibre, FibreParameters
+
+    p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
+    firing = tuple(np.arange(0.0, duration, 25.0) + 0.5)
+
+    def go(dt=0.01, **kw):
+        return Fibre("shorten_fast", p, dt=dt, **kw).run(duration, firing_times=firing, dt_record=1.0)
+
+    refs = {dt: go(dt) for dt in (0.005, 0.0025)}
+
+    def err(r, ref):  # A_1: the first recorded crossbridge state
+        name = next(iter(ref.murf))
+        return 100 * np.max(np.abs(r.murf[name] - ref.murf[name])) / np.ptp(ref.murf[name])
+
+    print()
+    print(f"The reaction step against the splitting: fast MURF, 40 Hz, {duration:g} ms, Godunov dt = 0.01; A_1 error %")
+    print("| reaction | against dt 0.005 | against dt 0.0025 |")
+    print("|---|---|---|")
+    print(f"| (dt 0.005 itself) | | {err(refs[0.005], refs[0.0025]):.3f} |")
+    for label, kw in (("SDIRK2, 1 step", {}), ("SDIRK2, 4 sub-steps", {"reaction_substeps": 4}),
+                      ("Heun, 40 sub-steps", {"reaction": "heun", "reaction_substeps": 40})):
+        r = go(**kw)
+        print(f"| {label} | {err(r, refs[0.005]):.3f} | {err(r, refs[0.0025]):.3f} |", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="8 ms instead of 30")
@@ -198,10 +228,16 @@ def main():
     ap.add_argument("--heun-ms", type=float, default=None,
                     help="how long the MURFs' Heun runs are (default: the train's length, at most 50 ms; "
                          "its error is comparable with the others' only at the full length)")
+    ap.add_argument("--reaction-study-ms", type=float, default=None,
+                    help="only: does a more accurate reaction step bring the 40 Hz MURF closer to fine references? "
+                         "(SDIRK2 with 1 and 4 sub-steps, Heun with 40, over this many ms; docs/fibre.md used 100)")
     ap.add_argument("--work-precision", action="store_true",
                     help="also: CV error against a dt-converged reference vs CPU time, for several splittings and dt")
     args = ap.parse_args()
     pinned = pin_one_core()
+    if args.reaction_study_ms:
+        reaction_against_splitting(args.reaction_study_ms)
+        return
     if args.murf:
         print(f"{'pinned to one core' if pinned else 'not pinned'}")
         heun_ms = args.heun_ms if args.heun_ms is not None else min(args.murf_ms, 50.0)
