@@ -1,6 +1,7 @@
 """Kernel benchmark (issue: code generator).  One command:
 
     python3 benchmarks/kernels.py [--cells 10000] [--repeat 20]
+    python3 benchmarks/kernels.py --devset [DIR]    # only: cold builds of the development-set models
 
 Measured in the same run, on one core, with a C harness (no Python in the
 timed loops): ns per cell-evaluation of myoforge's RHS (scalar and batch,
@@ -103,12 +104,60 @@ def codegen_times(tmp: Path) -> tuple[float, float]:
     return cold, hit
 
 
+DEVSET = ROOT.parent / "shared" / "cellml" / "devset"
+
+COLD_BUILD = """
+import sys, time
+t = time.perf_counter()
+from myoforge.codegen import compile_model
+mod = compile_model(sys.argv[1])
+print(mod.N_STATES, time.perf_counter() - t)
+"""
+
+
+def devset_cold_builds(root: Path):
+    """Every development-set model that builds: codegen + compile in a new process with an empty cache (the
+    issue: <= 15 s for any model under 100 states).  Models that are refused or need a parameter file are
+    listed as not built."""
+    files = sorted(root.glob("*/data/*.cellml"))
+    if not files:
+        raise SystemExit(f"no development-set models under {root}")
+    rows, refused = [], []
+    for f in files:
+        with tempfile.TemporaryDirectory() as d:
+            env = dict(os.environ, MYOFORGE_CACHE_DIR=d)
+            r = subprocess.run([sys.executable, "-c", COLD_BUILD, str(f)], env=env, cwd=d, capture_output=True,
+                               text=True)
+        name = f.parent.parent.name.removeprefix("physiology-cellml-")
+        if r.returncode != 0:
+            refused.append(name)
+            continue
+        states, seconds = r.stdout.split()[-2:]
+        rows.append((name, int(states), float(seconds)))
+    print(f"cold builds (codegen + compile, new process, empty cache) of {len(rows)} development-set models "
+          f"({len(refused)} not built: refused, or need a parameter file)")
+    print("| model | states | s |")
+    print("|---|---|---|")
+    for name, states, seconds in sorted(rows, key=lambda r: r[1]):
+        print(f"| {name[:60]} | {states} | {seconds:.1f} |")
+    under = [r for r in rows if r[1] < 100]
+    if under:
+        worst = max(under, key=lambda r: r[2])
+        print(f"under 100 states: {len(under)} models, the slowest {worst[2]:.1f} s ({worst[0][:60]}, {worst[1]} "
+              f"states; issue target <= 15 s)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cells", type=int, nargs="+", default=[1000, 10000],
                     help="cell counts (10^3 fits in L2; 10^4, the issue's size, streams 112 arrays from memory)")
     ap.add_argument("--repeat", type=int, default=20)
+    ap.add_argument("--devset", nargs="?", const=str(DEVSET), default=None, metavar="DIR",
+                    help="only: cold builds of every development-set model (default ../shared/cellml/devset)")
     args = ap.parse_args()
+    if args.devset:
+        devset_cold_builds(Path(args.devset))
+        return
     from myoforge.codegen import build, generate
 
     with tempfile.TemporaryDirectory() as d:
