@@ -130,7 +130,9 @@ def run_check(paths, jobs: int | None = None, timeout: float = 300.0, duration: 
     files = find_models(paths)
     jobs = max(1, jobs or os.cpu_count() or 1)
     ctx = mp.get_context("spawn")
-    pending = collections.deque(files)
+    # the largest files first (the size is a fair guess at the build time): the longest build does not start
+    # last and leave the other workers idle while it runs (devset: Heijman 2011, 568 kB, 75 s of 290 s)
+    pending = collections.deque(sorted(files, key=lambda p: -p.stat().st_size))
     running = {}
     rows = []
     out = open(report, "w") if report else None
