@@ -2,14 +2,13 @@
 
     python3 docs/stimulus_split_study.py [--ms 100] [--length 16]
 
-The fibre's Godunov step gives the pulse to the reaction: the stimulated cell's ODEs see V driven up by
-dt g I_s within the step (160 mV at dt = 0.01 ms), and the implicit diffusion then takes most of it away.
-Algebraically the charge is the same if the pulse is instead a source of the implicit diffusion step,
-(M + dt K) V^{n+1} = M V_hat + dt g I_s M e_s, with the reaction seeing no stimulus: only what the ion
-channels see changes, the balanced V instead of the overshoot.  This is a prototype on the NumPy path
-(fixed steps, Godunov, implicit Euler): a subclass of Fibre, not an option of it.  Printed, for both: the
-stimulated node's peak V and A_1 error against dt = 0.0025 ms at dt = 0.01 and 0.005, the largest A_1
-error elsewhere, and the CV.
+The fibre's Godunov step gives the pulse to the reaction (``Fibre(stimulus_step="reaction")``, the thesis):
+the stimulated cell's ODEs see V driven up by dt I_s/Cm within the step (160 mV at dt = 0.01 ms), and the
+implicit diffusion then takes most of it away.  ``stimulus_step="diffusion"`` gives the same charge to the
+implicit diffusion step instead, (M + dt K) V^{n+1} = M V_hat + dt (I_s/Cm) M e_s, with the reaction seeing
+no stimulus: only what the ion channels see changes, the balanced V instead of the overshoot.  Printed, for
+both: the stimulated node's peak V and A_1 error against dt = 0.0025 ms at dt = 0.01 and 0.005, the largest
+A_1 error elsewhere, and the CV.
 """
 from __future__ import annotations
 
@@ -17,39 +16,12 @@ import argparse
 
 import numpy as np
 
-from myoforge.runtime.fibre import Fibre, FibreParameters, stimulus_gain, tridiag_matvec
+from myoforge.runtime.fibre import Fibre, FibreParameters
 
 
-class PulseInDiffusion(Fibre):
-    """The pulse as a source of the implicit diffusion step instead of a current of the reaction step."""
-
-    def _react(self, stepper, t, h, Y, P, U):
-        self._pulse = U[self.iu, self.stim_node]
-        U[self.iu, self.stim_node] = 0.0
-        super()._react(stepper, t, h, Y, P, U)
-        U[self.iu, self.stim_node] = self._pulse
-
-    def diffusion_step(self, V_hat, phi_e, implicit_euler=False, multiple=1):
-        th, dt, A = self._diffusion_matrix(implicit_euler, multiple)
-        if th != 1.0:
-            raise ValueError("the prototype has implicit-Euler diffusion only")
-        (md, me), (kd, ke) = self.M, self.K_diff
-        b = tridiag_matvec(md, me, V_hat)
-        if self.coupling == "lagged":
-            b -= dt * tridiag_matvec(*self.K, phi_e)
-        if self._pulse:
-            e = np.zeros(self.n)
-            e[self.stim_node] = 1.0
-            b += dt * self._gain * self._pulse * tridiag_matvec(md, me, e)  # mV/ms at the node, times M
-        return A.solve(b)
-
-
-def run(cls, params, dt, duration, firing):
-    f = cls("shorten_fast", params, dt=dt)
-    f._linalg = None  # the NumPy diffusion step (the one the subclass replaces)
-    f._gain = stimulus_gain(f.kernel, f.roles, f.cell_parameters) * f.roles.voltage_factor / f.roles.time_factor
-    f._pulse = 0.0
-    return f.run(duration, firing_times=firing, dt_record=1.0)
+def run(split, params, dt, duration, firing):
+    return Fibre("shorten_fast", params, dt=dt, stimulus_step=split).run(duration, firing_times=firing,
+                                                                          dt_record=1.0)
 
 
 def main():
@@ -64,8 +36,8 @@ def main():
     print("| pulse given to | peak V at the stimulated node, dt 0.01 / 0.005 / 0.0025 | A_1 err there, dt 0.01 | "
           "dt 0.005 | largest A_1 err elsewhere, dt 0.01 | dt 0.005 | CV dt 0.01 / 0.005 / 0.0025 |")
     print("|---|---|---|---|---|---|---|")
-    for label, cls in (("the reaction (the thesis)", Fibre), ("the diffusion step", PulseInDiffusion)):
-        runs = {dt: run(cls, params, dt, args.ms, firing) for dt in (0.01, 0.005, 0.0025)}
+    for label, split in (("the reaction (the thesis)", "reaction"), ("the diffusion step", "diffusion")):
+        runs = {dt: run(split, params, dt, args.ms, firing) for dt in (0.01, 0.005, 0.0025)}
         ref = runs[0.0025]
         s = ref.stimulus_node
         name = next(iter(ref.murf))

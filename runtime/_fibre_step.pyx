@@ -69,19 +69,22 @@ cdef class FibreLinearAlgebra:
         self.t = np.empty(self.n)
 
     def diffuse(self, double[::1] v, double fV, double[::1] phi, double[::1] af, double[::1] ae, double theta,
-                double dt, bint lagged, double[::1] V_out):
+                double dt, bint lagged, double[::1] V_out, int source_node=-1, double source=0.0):
         """One diffusion step and the extracellular solve after it, in place.
 
         ``v``: the model's V after the reaction (model units; ``fV`` converts to mV), overwritten with V after the
         diffusion; ``phi``: phi_e of the last step in, the new one out; (``af``, ``ae``): pttrf factors of
-        M + theta dt K_diff; ``V_out``: V after the diffusion in mV (the activation sample)."""
-        cdef int n = self.n, i, one = 1, info = 0, m = n - 1
+        M + theta dt K_diff; ``V_out``: V after the diffusion in mV (the activation sample); ``source`` [mV/ms]:
+        a stimulus at node ``source_node`` given to this step, dt source M e_s on the right-hand side."""
+        cdef int n = self.n, i, one = 1, info = 0, m = n - 1, s = source_node
         if v.shape[0] != n or phi.shape[0] != n or af.shape[0] != n or ae.shape[0] != n - 1 or V_out.shape[0] != n:
             raise ValueError(f"diffuse: arrays must have {n} nodes")
+        if source != 0.0 and not 0 <= s < n:
+            raise ValueError(f"diffuse: source node {s} is outside the grid of {n} nodes")
         cdef double *x = &self.x[0]
         cdef double *b = &self.b[0]
         cdef double *t = &self.t[0]
-        cdef double c = (1.0 - theta) * dt
+        cdef double c = (1.0 - theta) * dt, cs = dt * source
         cdef double mean
         with nogil:
             for i in range(n):
@@ -95,6 +98,12 @@ cdef class FibreLinearAlgebra:
                 _matvec(&self.kd[0], &self.ke[0], &phi[0], t, n)
                 for i in range(n):
                     b[i] -= dt * t[i]
+            if source != 0.0:  # the column s of M, as fibre.Fibre.diffusion_step adds it
+                b[s] += cs * self.md[s]
+                if s > 0:
+                    b[s - 1] += cs * self.me[s - 1]
+                if s < n - 1:
+                    b[s + 1] += cs * self.me[s]
             _pttrs(&n, &one, &af[0], &ae[0], b, &n, &info)
         if info != 0:
             raise _linalg_error(info)

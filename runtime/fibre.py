@@ -42,6 +42,17 @@ Crank-Nicolson, the diffusion steps during a stimulus pulse and the two after
 it are implicit Euler (Rannacher's start-up), because Crank-Nicolson rings on
 the stimulated node's spike.
 
+Stimulus: ``stimulus_step="reaction"`` (the thesis) gives the pulse to step 1,
+as the cell model's stimulus input.  ``"diffusion"`` gives it to step 2
+instead, as the source dt (I_s/Cm) M e_s on its right-hand side (the same
+charge), and the reaction sees no stimulus.  Both are consistent splittings
+of the same equations; they differ at the stimulated node.  There the
+reaction step drives V up by dt I_s/Cm (160 mV at dt = 0.01 ms), and the
+implicit diffusion takes most of it away again, so that node's ion channels
+see an overshoot that shrinks only with dt: its peak V is 56/65/70 mV at
+dt = 0.01/0.005/0.0025 ms against 73-74 mV with the pulse in the diffusion
+step (docs/fibre.md).  Everywhere else the two agree to the splitting error.
+
 Units, in one place.  Cell models: V [mV], t [ms], currents [uA/cm^2],
 C_m [uF/cm^2].  Tissue: x [mm], sigma [mS/mm], Am [1/mm], Cm [uF/mm^2],
 stimulus [uA/mm^3].  Then mS/mm * mV/mm^2 = uA/mm^3 = (1/mm)(uF/mm^2)(mV/ms),
@@ -56,6 +67,7 @@ are the models' 1 and 0.58 uF/cm^2.
 from __future__ import annotations
 
 import bisect
+import inspect
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -72,6 +84,7 @@ UF_PER_CM2_PER_UF_PER_MM2 = 100.0
 SPLITTINGS = ("godunov", "strang")
 COUPLINGS = ("lagged", "implicit")
 REACTIONS = ("sdirk2", "backward_euler", "heun", "lsoda")
+STIMULUS_STEPS = ("reaction", "diffusion")
 SOLVERS = ("lapack", "banded")
 
 @dataclass
@@ -374,6 +387,8 @@ class Fibre:
     (explicit, ``reaction_substeps`` per step) or ``"lsoda"`` (SciPy's
     LSODA per node on the compiled kernels, as the thesis; slow, for
     reference).  ``reaction_substeps`` splits each reaction step further.
+    ``stimulus_step`` is the splitting step that gets the pulse, ``"reaction"``
+    (the thesis) or ``"diffusion"`` (see the module docstring).
     """
 
     def __init__(self, kernel, params: FibreParameters | None = None, *, dt: float = 0.01,
@@ -381,7 +396,7 @@ class Fibre:
                  reaction: str = "sdirk2", reaction_substeps: int = 1, lumped_mass: bool = False,
                  solver: str = "lapack", roles: CellRoles | None = None, cell_parameters=None,
                  newton_rtol: float = 1e-5, lsoda_tol: tuple = (1e-8, 1e-10), block: int = 16,
-                 max_jac_age: int = 5, check_units: bool = True):
+                 max_jac_age: int = 5, check_units: bool = True, stimulus_step: str = "reaction"):
         self.kernel = kernel if isinstance(kernel, Kernel) else Kernel(kernel)
         self.params = params or FibreParameters()
         if splitting not in SPLITTINGS:
@@ -390,12 +405,15 @@ class Fibre:
             raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
         if reaction not in REACTIONS:
             raise ValueError(f"reaction must be one of {REACTIONS}, got {reaction!r}")
+        if stimulus_step not in STIMULUS_STEPS:
+            raise ValueError(f"stimulus_step must be one of {STIMULUS_STEPS}, got {stimulus_step!r}")
         if not 0.5 <= theta <= 1.0:
             raise ValueError(f"theta must be in [0.5, 1] (1: implicit Euler, 0.5: Crank-Nicolson), got {theta}")
         if dt <= 0 or reaction_substeps < 1:
             raise ValueError("dt must be positive and reaction_substeps >= 1")
         self.dt, self.splitting, self.theta, self.coupling = dt, splitting, theta, coupling
         self.reaction, self.reaction_substeps, self.solver = reaction, reaction_substeps, solver
+        self.stimulus_step = stimulus_step
         self.roles = (roles or CellRoles.for_kernel(self.kernel)).check(self.kernel, check_units)
         k = self.kernel
         self.n = self.params.n_nodes()
@@ -487,9 +505,10 @@ class Fibre:
             return th, dt, A
         return th, dt, (self._A_ie if th == 1.0 else self._A)
 
-    def diffusion_step(self, V_hat, phi_e, implicit_euler: bool = False, multiple: int = 1):
+    def diffusion_step(self, V_hat, phi_e, implicit_euler: bool = False, multiple: int = 1, source: float = 0.0):
         """Step 2: V^{n+1} from the reaction's V_hat and phi_e^n (``implicit_euler``: theta = 1 for this step;
-        ``multiple``: a step of ``multiple`` dt, implicit Euler, for the adaptive run)."""
+        ``multiple``: a step of ``multiple`` dt, implicit Euler, for the adaptive run; ``source`` [mV/ms]: the
+        stimulus at the stimulated node, when it is given to this step, ``stimulus_step="diffusion"``)."""
         th, dt, A = self._diffusion_matrix(implicit_euler, multiple)
         (md, me), (kd, ke) = self.M, self.K_diff
         b = tridiag_matvec(md, me, V_hat)
@@ -497,6 +516,13 @@ class Fibre:
             b -= (1.0 - th) * dt * tridiag_matvec(kd, ke, V_hat)
         if self.coupling == "lagged":
             b -= dt * tridiag_matvec(*self.K, phi_e)
+        if source != 0.0:  # dt source M e_s: the pulse's charge, spread as the mass matrix spreads V
+            s, cs = self.stim_node, dt * source
+            b[s] += cs * md[s]
+            if s > 0:
+                b[s - 1] += cs * me[s - 1]
+            if s < self.n - 1:
+                b[s + 1] += cs * me[s]
         return A.solve(b)
 
     def extracellular_solve(self, V, i_e=None):
@@ -642,6 +668,11 @@ class Fibre:
         U = np.zeros((k.module.N_INPUTS, n))
         # uA/cm^2 at the stimulated node, as the model's stimulus input (units and sign converted)
         I_s = self._stim_scale * UA_PER_CM2_PER_UA_PER_MM2 * pr.stimulus_current / pr.Am
+        # the pulse as dV/dt [mV/ms] at the node (uA/mm^3 / (1/mm uF/mm^2) = A/F), when the diffusion step gets it
+        to_diffusion = self.stimulus_step == "diffusion"
+        pulse_rate = pr.stimulus_current / (pr.Am * self.Cm)
+        if to_diffusion:
+            I_s = 0.0  # the reaction sees no stimulus
         fV, ft = self.roles.voltage_factor, self.roles.time_factor  # model -> mV, ms
         stepper = self._make_stepper()
         if adaptive:  # blocks of nodes, each with its own reaction step (and, in the stepper, its own Jacobian)
@@ -787,12 +818,14 @@ class Fibre:
             smooth = self.theta < 1.0 and any(stim_on(t + f * dt) for f in (0.5, -0.5, -1.5, -2.5))
             # the sample for activation times: after the diffusion (Godunov: the end of the step;
             # Strang: half a reaction step short of it, i.e. at about t + dt/2 for the reaction)
+            src = pulse_rate if to_diffusion and stim_on(t + 0.5 * h) else 0.0
             if linalg is not None:  # both solves in one call (their time is the diffusion's)
                 th_s, dt_s, A_s = self._diffusion_matrix(smooth, mult)
-                linalg.diffuse(Y[self.iv], fV, phi, A_s.df, A_s.ef, th_s, dt_s, lagged, Vd)
+                linalg.diffuse(Y[self.iv], fV, phi, A_s.df, A_s.ef, th_s, dt_s, lagged, Vd, self.stim_node, src)
                 timing["diffusion"] += clock() - c1
             else:
-                Y[self.iv] = self.diffusion_step(fV * Y[self.iv], phi, implicit_euler=smooth, multiple=mult) / fV
+                Y[self.iv] = self.diffusion_step(fV * Y[self.iv], phi, implicit_euler=smooth, multiple=mult,
+                                                 source=src) / fV
                 c2 = clock()
                 timing["diffusion"] += c2 - c1
                 Vd = fV * Y[self.iv]
@@ -892,6 +925,7 @@ class Fibre:
             stats.update({f"reaction_{key}": v for key, v in stepper.stats.items()})
         settings = {"dt": dt, "splitting": self.splitting, "theta": self.theta, "coupling": self.coupling,
                     "reaction": self.reaction, "reaction_substeps": self.reaction_substeps,
+                    "stimulus_step": self.stimulus_step,
                     "length": pr.length, "dx": pr.dx, "Am": pr.Am, "Cm_uF_per_mm2": self.Cm,
                     "sigma_i": pr.sigma_i, "sigma_e": pr.sigma_e, "stimulus_current": pr.stimulus_current,
                     "stimulus_duration": pr.stimulus_duration, "duration": duration, "adaptive": bool(adaptive)}
@@ -909,7 +943,7 @@ class Fibre:
 def simulate_fibre(model="shorten_fast", duration: float = 30.0, *, length: float = 32.0, dx: float = 0.0625,
                    stimulus: str | int = "end", firing_times=(0.0,), dt: float = 0.01, **options) -> FibreResult:
     """One fibre run with the thesis' tissue parameters (``options`` go to :class:`Fibre` and :meth:`Fibre.run`)."""
-    run_keys = {"dt_record", "dt_murf", "probes", "y0", "activation_threshold", "progress"}
+    run_keys = set(inspect.signature(Fibre.run).parameters) - {"self", "duration", "firing_times"}
     run_opts = {k: options.pop(k) for k in list(options) if k in run_keys}
     tissue = {k: options.pop(k) for k in list(options) if k in FibreParameters.__dataclass_fields__}
     params = FibreParameters(length=length, dx=dx, stimulus_node=stimulus, **tissue)

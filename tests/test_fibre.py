@@ -297,6 +297,14 @@ def test_cli_simulate_fibre(tmp_path, capsys):
     assert rc == 0 and "conduction velocity" in text and out.exists() and (tmp_path / "f.png").exists()
     assert main(["simulate-fibre", "--dx", "0.3", "--duration", "1"]) == 2
     assert "does not divide" in capsys.readouterr().err
+    # the pulse in the diffusion step and adaptive steps reach the run (its saved settings say what ran)
+    import json
+
+    assert main(["simulate-fibre", "--length", "4", "--dx", "0.25", "--duration", "3", "--stimulus-step", "diffusion",
+                 "--adaptive", "--save", str(out)]) == 0
+    assert "the pulse in the diffusion step, adaptive steps" in capsys.readouterr().out
+    settings = json.loads(str(np.load(out)["meta"]))["settings"]
+    assert settings["stimulus_step"] == "diffusion" and settings["adaptive"] and settings["dv_max"] == 0.5
 
 
 def test_bad_fibre_settings_are_clear():
@@ -447,6 +455,62 @@ def test_the_stimulated_blocks_short_steps_keep_its_node_on_the_fixed_step():
     assert error_at_the_stimulated_node(dt_stimulated=0.5) > 0.0015  # what the short steps there remove
 
 
+# -- the pulse in the diffusion step (stimulus_step="diffusion") ------------------------------------------------
+
+@pytest.mark.parametrize("node, lumped", [("end", False), ("centre", False), (32, True)])
+def test_the_pulse_in_the_diffusion_step_injects_the_pulses_charge(node, lumped):
+    """With no-flux ends K has zero column sums, so a diffusion step changes the membrane charge
+    1^T M V = int Am Cm V dx only by its source: dt i_s int phi_s dx per step (i_s [uA/mm^3] over the
+    stimulated node's hat function: h, or h/2 at an end), whatever the node, the mass matrix or the step
+    length.  It is also the charge the reaction step injects, dt I_s/Cm at the node times the node's
+    column of M.  The source in mV/ms is the cell model's own dV/dt per stimulus input (measured from its
+    compiled RHS) times that input."""
+    from myoforge.runtime.fibre import stimulus_gain
+
+    p = FibreParameters(length=2.0, dx=0.0625, stimulus_node=node, stimulus_current=8000.0)
+    f = Fibre(FAST, p, lumped_mass=lumped, stimulus_step="diffusion")
+    rng = np.random.default_rng(3)
+    V, phi = -80.0 + 10.0 * rng.random(f.n), rng.random(f.n)
+    g = stimulus_gain(f.kernel, f.roles, f.cell_parameters) * f.roles.voltage_factor / f.roles.time_factor
+    I_s = f._stim_scale * 100.0 * p.stimulus_current / p.Am  # the reaction's stimulus input (Fibre.run)
+    source = g * I_s
+    assert source == pytest.approx(p.stimulus_current / (p.Am * f.Cm), rel=1e-12) and source > 0
+    md, me = f.M
+    for multiple in (1, 5):
+        dt = f.dt * multiple
+        W = f.diffusion_step(V, phi, multiple=multiple, source=source)
+        W0 = f.diffusion_step(V, phi, multiple=multiple)
+        charge = np.sum(tridiag_matvec(md, me, W - W0))
+        width = p.dx if 0 < f.stim_node < f.n - 1 else 0.5 * p.dx  # int phi_s dx: an end node's is half
+        assert charge == pytest.approx(dt * p.stimulus_current * width, rel=1e-10)
+        col = tridiag_matvec(md, me, np.eye(f.n)[f.stim_node])
+        assert np.sum(col) * dt * source == pytest.approx(charge, rel=1e-10)  # what the reaction injects
+    with pytest.raises(ValueError, match="stimulus_step must be one of"):
+        Fibre(FAST, p, stimulus_step="membrane")
+
+
+def test_the_pulse_in_the_diffusion_step_converges_at_the_stimulated_node():
+    """The thesis' split gives the pulse to the reaction: the stimulated cell's channels see V driven up by
+    dt I_s/Cm within the step (160 mV at dt = 0.01 ms) before the diffusion takes most of it away, and the
+    node's peak V converges to the limit only as fast as dt shrinks.  With the pulse in the diffusion step
+    the peak is near the limit already at dt = 0.01.  Both splittings converge to the same peak: the gap
+    between them halves with dt (first order), and the fine runs of the two agree."""
+    p = FibreParameters(length=4.0, dx=0.0625, stimulus_node="centre")
+    peak = {(split, dt): Fibre(FAST, p, dt=dt, stimulus_step=split).run(4.0, dt_record=0.5).peak_V
+            for split in ("reaction", "diffusion") for dt in (0.01, 0.005, 0.0025)}
+    s = Fibre(FAST, p).stim_node
+    d = {dt: peak["diffusion", dt][s] for dt in (0.01, 0.005, 0.0025)}
+    r = {dt: peak["reaction", dt][s] for dt in (0.01, 0.005, 0.0025)}
+    assert abs(d[0.01] - d[0.0025]) < 2.0 and abs(r[0.01] - r[0.0025]) > 8.0
+    gap = {dt: d[dt] - r[dt] for dt in d}
+    assert gap[0.01] > 0 and 1.6 < gap[0.01] / gap[0.005] < 2.4 and 1.6 < gap[0.005] / gap[0.0025] < 2.4
+    # away from the stimulated node the two splittings differ by a small part of the dt error (0.05 mV against
+    # 0.7 mV between dt = 0.01 and 0.0025)
+    far = np.abs(np.arange(p.n_nodes()) - s) > 8
+    split_gap = np.max(np.abs(peak["diffusion", 0.01][far] - peak["reaction", 0.01][far]))
+    assert split_gap < 0.2 * np.max(np.abs(peak["reaction", 0.01][far] - peak["reaction", 0.0025][far]))
+
+
 def test_a_centre_stimulated_cv_is_the_end_stimulated_cv_over_the_same_distances():
     """The issue saw a centre-stimulated fibre report a CV 2.4 % below the end-stimulated one.  The default
     window is 1/4 to 3/4 of the way to the far end, so a centre stimulus measures half as far from the
@@ -469,11 +533,16 @@ def test_a_centre_stimulated_cv_is_the_end_stimulated_cv_over_the_same_distances
     (dict(), True),
     (dict(splitting="strang", theta=0.5, coupling="implicit"), False),
     (dict(lumped_mass=True), False),
+    (dict(stimulus_step="diffusion"), False),
+    (dict(stimulus_step="diffusion"), True),
+    (dict(stimulus_step="diffusion", splitting="strang", theta=0.5, coupling="implicit"), False),
+    (dict(stimulus_step="diffusion", lumped_mass=True), False),
 ])
 def test_the_compiled_diffusion_and_bookkeeping_give_the_numpy_results_to_the_bit(opts, adaptive):
     """FibreLinearAlgebra.diffuse and track_activation do the NumPy code's operations in its order: V, phi_e,
     the A states, the activation times and the peaks of a run are the same to the bit with and without them
-    (Godunov and the adaptive run, Strang with Crank-Nicolson and the implicit coupling, a lumped mass)."""
+    (Godunov and the adaptive run, Strang with Crank-Nicolson and the implicit coupling, a lumped mass; each
+    with the pulse in the reaction and in the diffusion step)."""
     p = FibreParameters(length=6.0, dx=0.125, stimulus_node="centre")
     runs = []
     for compiled in (True, False):
@@ -504,6 +573,9 @@ def test_the_compiled_step_reports_a_non_finite_v_and_checks_its_arrays():
     f = Fibre(FAST, FibreParameters(length=1.0, dx=0.25))
     with pytest.raises(ValueError, match="5 nodes"):
         f._linalg.diffuse(np.zeros(4), 1.0, np.zeros(5), np.ones(5), np.zeros(4), 1.0, 0.01, True, np.zeros(5))
+    with pytest.raises(ValueError, match="source node 5"):
+        f._linalg.diffuse(np.zeros(5), 1.0, np.zeros(5), np.ones(5), np.zeros(4), 1.0, 0.01, True, np.zeros(5),
+                          5, 1.0)
 
 
 def test_the_compiled_block_schedule_makes_the_numpy_decisions():

@@ -316,6 +316,7 @@ def test_cli_run_folder_and_compare(tmp_path, capsys):
     ("[murf]\nfast_model = \"nope\"\n", r"\[murf\] fast_model: no bundled model"),
     ("[murf]\nlengthmm = 3\n", r"\[murf\] lengthmm: unknown key"),
     ("[mechanics]\nattachments = \"glued\"\n", r"\[mechanics\] attachments: must be"),
+    ("[murf]\nstimulus_step = \"membrane\"\n", r"\[murf\] stimulus_step: must be reaction or diffusion"),
 ])
 def test_simulation_configuration_errors(tmp_path, text, message):
     from myoforge.runtime.muscle import ConfigError
@@ -325,6 +326,21 @@ def test_simulation_configuration_errors(tmp_path, text, message):
     p.write_text(text)
     with pytest.raises(ConfigError, match=message):
         load_configuration(p)
+
+
+def test_the_murfs_stimulus_step_reaches_the_fibre(tmp_path):
+    """[murf] stimulus_step = "diffusion" becomes a Fibre option of every MURF (and part of its cache key);
+    left out, the MURFs keep the thesis' split and get no option."""
+    from myoforge.runtime.muscle.run import load_configuration
+    from myoforge.runtime.muscle.simulation import murf_origin
+
+    p = tmp_path / "c.toml"
+    settings = []
+    for text in ("[murf]\nstimulus_step = \"diffusion\"\n", ""):
+        p.write_text(text)
+        settings.append(load_configuration(p)[1].murf_settings())
+    assert settings[0].options == {"stimulus_step": "diffusion"} and settings[1].options == {}
+    assert murf_origin(settings[0], False) != murf_origin(settings[1], False)
 
 
 # -- analysis (5.2, 5.4) ------------------------------------------------------------------------------

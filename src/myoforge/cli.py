@@ -363,10 +363,12 @@ def _cmd_simulate_fibre(args):
     result = simulate_fibre(kernel, args.duration, length=args.length, dx=args.dx, stimulus=stim,
                             firing_times=firing, dt=args.dt, splitting=args.split, theta=theta,
                             coupling=args.coupling, reaction=args.reaction, dt_record=args.dt_record,
-                            progress=True, roles=roles, stimulus_current=args.stimulus_current)
+                            progress=True, roles=roles, stimulus_current=args.stimulus_current,
+                            stimulus_step=args.stimulus_step, adaptive=args.adaptive)
     st = result.stats
     print(f"{result.model}: {len(result.x)} nodes, dx = {args.dx} mm, dt = {args.dt} ms, {args.split} splitting, "
-          f"{args.reaction} reaction")
+          f"{args.reaction} reaction, the pulse in the {args.stimulus_step} step"
+          + (", adaptive steps" if args.adaptive else ""))
     print(f"propagated AP peak = {result.propagated_peak():.2f} mV (median over nodes > 2 mm from the stimulus); "
           f"at the stimulated node {result.peak_V[result.stimulus_node]:.1f} mV; activated nodes: "
           f"{int(np.isfinite(result.activation_time).sum())}/{len(result.x)}")
@@ -545,6 +547,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--coupling", choices=("lagged", "implicit"), default="lagged",
                    help="phi_e in the diffusion step: from the previous step (thesis) or solved with it")
     s.add_argument("--reaction", choices=("sdirk2", "backward_euler", "heun", "lsoda"), default="sdirk2")
+    s.add_argument("--stimulus-step", choices=("reaction", "diffusion"), default="reaction",
+                   help="the splitting step that gets the pulse: reaction (the thesis) or diffusion (the stimulated "
+                        "node converges in dt; docs/fibre.md)")
+    s.add_argument("--adaptive", action="store_true",
+                   help="multirate steps at rest (Godunov, implicit-Euler diffusion, sdirk2 or backward_euler only)")
     s.add_argument("--dt-record", type=_number("positive"), default=0.1, help="ms between recorded V, phi_e (default 0.1)")
     s.add_argument("--stimulus-current", type=_number("positive"), default=8000.0,
                    help="uA/mm^3 at the stimulated node (default 8000, the thesis')")
