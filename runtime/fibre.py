@@ -591,7 +591,7 @@ class Fibre:
     # -- driver -------------------------------------------------------------
     def run(self, duration: float, *, firing_times=(0.0,), dt_record: float = 0.1, dt_murf: float = 1.0,
             probes=(), y0=None, activation_threshold: float = -20.0, progress: bool = False,
-            adaptive: bool = False, dt_max: float = 0.5, dv_max: float = 0.5,
+            adaptive: bool = False, dt_max: float = 0.1, dv_max: float = 0.5,
             lead: float = 0.05, dt_stimulated: float = 0.05) -> FibreResult:
         """Simulate ``duration`` ms; the stimulated node gets a pulse at each of ``firing_times``.
 
@@ -606,7 +606,9 @@ class Fibre:
         the others by the pulse, has slow states the dV/dt bound does not see), and the stimulated node lies
         inside its block, not on an edge.  While no node moves (every block's nodes would allow the longest
         step), the diffusion steps are as long as the stimulated block's, and the blocks wait across them.
-        docs/fibre.md has the error and cost of a looser ``dv_max``.  Needs Godunov splitting, implicit
+        ``dt_max`` is 0.1 ms: with 0.5 ms (session 16) the resting cells' crossbridge states drifted from the
+        fixed step's pulse by pulse at the fibre's ends, where the error against a fine reference is largest
+        (docs/fibre.md).  docs/fibre.md has the error and cost of a looser ``dv_max``.  Needs Godunov splitting, implicit
         Euler diffusion and an implicit reaction (SDIRK2, L-stable, or backward Euler).
 
         A pulse is on during the reaction steps whose midpoint lies inside
