@@ -3,6 +3,8 @@
     python3 benchmarks/fibre.py            # 32 mm at 0.0625 mm (513 nodes), 30 ms: a few minutes
     python3 benchmarks/fibre.py --quick    # 8 ms (the AP is measured over a shorter stretch)
     python3 benchmarks/fibre.py --work-precision   # also CV error against cost, several splittings and dt
+    python3 benchmarks/fibre.py --murf --murf-repeat 2 --heun-ms 500   # the whole-muscle MURFs, 500 ms trains:
+                                   # fixed, adaptive and Heun (--stimulus-step reaction: the thesis' split)
 
 One core (the script pins itself to CPU 0 where it can).  Every path uses the
 same fibre: the thesis' tissue parameters, Godunov splitting at dt = 0.01 ms,
@@ -105,19 +107,23 @@ def work_precision(duration):
                   flush=True)
 
 
-def murf_trains(duration, heun_ms, repeat=1):
+def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
     """The MURFs a whole-muscle run uses (32 mm, centre-stimulated, 10 Hz slow and 40 Hz fast trains): fixed
     dt = 0.01 against adaptive multirate steps (Fibre.run(adaptive=True)) and explicit Heun at its stable
     sub-step, each against a fine fixed-step reference (dt = 0.005 ms).  Errors: max over nodes and 1-ms
     samples of |A - A_ref| / range(A_ref), for A_1 and A_2; CV relative.  Heun runs ``heun_ms`` ms only (its
     CPU time is scaled to the full duration for the ratio; its error is over its own span).  ``repeat``: the fixed
-    and adaptive runs are repeated, alternating, and the least CPU time of each is reported."""
+    and adaptive runs are repeated, alternating, and the least CPU time of each is reported.  ``stimulus_step``:
+    the splitting step that gets the pulse in every run, the reference's included (Fibre(stimulus_step=...);
+    "reaction" is the thesis' split, under which the stimulated node converges only at first order in dt and
+    the dt 0.005 reference is 0.7 % from a dt 0.0025 run there; docs/fibre.md)."""
     from myoforge.runtime.fibre import Fibre, FibreParameters
 
     p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
     print()
-    print(f"MURF trains, 32 mm, 513 nodes, centre stimulus, {duration:g} ms; errors against fixed dt = 0.005 ms"
-          + (f"; fixed and adaptive CPU: the least of {repeat} runs" if repeat > 1 else ""))
+    print(f"MURF trains, 32 mm, 513 nodes, centre stimulus, {duration:g} ms, the pulse in the {stimulus_step} step; "
+          "errors against fixed dt = 0.005 ms" + (f"; fixed and adaptive CPU: the least of {repeat} runs" if repeat > 1
+                                                  else ""))
     print("| model, train | scheme | CPU s | x fixed | A_1 err % | A_2 err % | CV err % |")
     print("|---|---|---|---|---|---|---|")
     notes = []
@@ -127,18 +133,19 @@ def murf_trains(duration, heun_ms, repeat=1):
 
         def go(span=duration, dt=0.01, **kw):
             t0 = time.process_time()
-            r = Fibre(model, p, dt=dt, **{k: v for k, v in kw.items() if k in ("reaction", "reaction_substeps")}).run(
+            r = Fibre(model, p, dt=dt, stimulus_step=stimulus_step,
+                      **{k: v for k, v in kw.items() if k in ("reaction", "reaction_substeps")}).run(
                 span, firing_times=[f for f in firing if f < span], dt_record=1.0,
-                **{k: v for k, v in kw.items() if k in ("adaptive", "dv_max", "dt_stimulated")})
+                **{k: v for k, v in kw.items() if k in ("adaptive", "dv_max", "dt_max", "dt_stimulated")})
             return r, time.process_time() - t0
 
         ref, _ = go(dt=0.005)
         ref_short = None
         rows = [("fixed dt 0.01", *go()), ("adaptive", *go(adaptive=True))]
-        # the default before session 16 (a tighter V bound), and the stimulated block with the resting blocks'
-        # long steps between pulses (what its short steps, dt_stimulated, buy)
-        extra = [("adaptive, dv_max 0.25 mV", *go(adaptive=True, dv_max=0.25)),
-                 ("adaptive, dt_stimulated 0.5 ms", *go(adaptive=True, dt_stimulated=0.5))]
+        # session 16's default (reaction steps of up to 0.5 ms at rest), and with the stimulated block's too (what
+        # its short steps, dt_stimulated, buy)
+        extra = [("adaptive, dt_max 0.5 ms", *go(adaptive=True, dt_max=0.5)),
+                 ("adaptive, dt_max and dt_stimulated 0.5 ms", *go(adaptive=True, dt_max=0.5, dt_stimulated=0.5))]
         for _ in range(repeat - 1):  # the least CPU of ``repeat`` runs each, alternating (noisy hosts)
             for i, kw in enumerate(({}, {"adaptive": True})):
                 r_again, cpu_again = go(**kw)
@@ -225,6 +232,9 @@ def main():
     ap.add_argument("--murf-ms", type=float, default=500.0, help="length of the MURF trains (default 500)")
     ap.add_argument("--murf-repeat", type=int, default=1,
                     help="run fixed and adaptive this many times, alternating, and report the least CPU of each")
+    ap.add_argument("--stimulus-step", choices=("diffusion", "reaction"), default="diffusion",
+                    help="with --murf: the splitting step that gets the pulse in every run (default diffusion; "
+                         "reaction: the thesis' split, session 16's tables)")
     ap.add_argument("--heun-ms", type=float, default=None,
                     help="how long the MURFs' Heun runs are (default: the train's length, at most 50 ms; "
                          "its error is comparable with the others' only at the full length)")
@@ -241,7 +251,8 @@ def main():
     if args.murf:
         print(f"{'pinned to one core' if pinned else 'not pinned'}")
         heun_ms = args.heun_ms if args.heun_ms is not None else min(args.murf_ms, 50.0)
-        murf_trains(args.murf_ms, heun_ms=min(heun_ms, args.murf_ms), repeat=max(args.murf_repeat, 1))
+        murf_trains(args.murf_ms, heun_ms=min(heun_ms, args.murf_ms), repeat=max(args.murf_repeat, 1),
+                    stimulus_step=args.stimulus_step)
         return
     duration = 8.0 if args.quick else 30.0
     nodes = 513
