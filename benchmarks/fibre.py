@@ -136,16 +136,16 @@ def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
             r = Fibre(model, p, dt=dt, stimulus_step=stimulus_step,
                       **{k: v for k, v in kw.items() if k in ("reaction", "reaction_substeps")}).run(
                 span, firing_times=[f for f in firing if f < span], dt_record=1.0,
-                **{k: v for k, v in kw.items() if k in ("adaptive", "dv_max", "dt_max", "dt_stimulated")})
+                **{k: v for k, v in kw.items() if k in ("adaptive", "dv_max", "dt_max", "da_max", "dt_stimulated")})
             return r, time.process_time() - t0
 
         ref, _ = go(dt=0.005)
         ref_short = None
         rows = [("fixed dt 0.01", *go()), ("adaptive", *go(adaptive=True))]
-        # session 16's default (reaction steps of up to 0.5 ms at rest), and with the stimulated block's too (what
-        # its short steps, dt_stimulated, buy)
-        extra = [("adaptive, dt_max 0.5 ms", *go(adaptive=True, dt_max=0.5)),
-                 ("adaptive, dt_max and dt_stimulated 0.5 ms", *go(adaptive=True, dt_max=0.5, dt_stimulated=0.5))]
+        # session 16's scheme (the reaction steps from V's rate alone), and with the stimulated block's steps as long
+        # as the resting blocks' too (what its short steps, dt_stimulated, buy)
+        extra = [("adaptive, no da_max (session 16)", *go(adaptive=True, da_max=None)),
+                 ("adaptive, no da_max, dt_stimulated 0.5 ms", *go(adaptive=True, da_max=None, dt_stimulated=0.5))]
         for _ in range(repeat - 1):  # the least CPU of ``repeat`` runs each, alternating (noisy hosts)
             for i, kw in enumerate(({}, {"adaptive": True})):
                 r_again, cpu_again = go(**kw)

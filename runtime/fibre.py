@@ -591,8 +591,8 @@ class Fibre:
     # -- driver -------------------------------------------------------------
     def run(self, duration: float, *, firing_times=(0.0,), dt_record: float = 0.1, dt_murf: float = 1.0,
             probes=(), y0=None, activation_threshold: float = -20.0, progress: bool = False,
-            adaptive: bool = False, dt_max: float = 0.1, dv_max: float = 0.5,
-            lead: float = 0.05, dt_stimulated: float = 0.05) -> FibreResult:
+            adaptive: bool = False, dt_max: float = 0.5, dv_max: float = 0.5,
+            lead: float = 0.05, dt_stimulated: float = 0.05, da_max: float | None = 0.003) -> FibreResult:
         """Simulate ``duration`` ms; the stimulated node gets a pulse at each of ``firing_times``.
 
         ``adaptive``: multirate in time.  The nodes are cut into blocks (2 x ``block`` nodes); each block's
@@ -606,10 +606,13 @@ class Fibre:
         the others by the pulse, has slow states the dV/dt bound does not see), and the stimulated node lies
         inside its block, not on an edge.  While no node moves (every block's nodes would allow the longest
         step), the diffusion steps are as long as the stimulated block's, and the blocks wait across them.
-        ``dt_max`` is 0.1 ms: with 0.5 ms (session 16) the resting cells' crossbridge states drifted from the
-        fixed step's pulse by pulse at the fibre's ends, where the error against a fine reference is largest
-        (docs/fibre.md).  docs/fibre.md has the error and cost of a looser ``dv_max``.  Needs Godunov splitting, implicit
-        Euler diffusion and an implicit reaction (SDIRK2, L-stable, or backward Euler).
+        ``da_max``: a block's reaction step is also at most the one over which the recorded states (A_1, A_2)
+        change by ``da_max`` of their largest value so far, at their rates over the last recording interval
+        (``dt_murf``; None: V's bound alone).  The V bound does not see the slow states' relaxation after an
+        AP; with V's alone the slow model's A at the fibre's ends drifted from the fixed step's pulse by pulse
+        (docs/fibre.md).  The diffusion steps still follow V alone.  docs/fibre.md has the error and cost of a
+        looser ``dv_max``.  Needs Godunov splitting, implicit Euler diffusion and an implicit reaction (SDIRK2,
+        L-stable, or backward Euler).
 
         A pulse is on during the reaction steps whose midpoint lies inside
         ``[t_k, t_k + stimulus_duration)`` (pulse edges on the dt grid are exact).
@@ -647,6 +650,8 @@ class Fibre:
             _check_number("dv_max", dv_max, positive=True)
             _check_number("lead", lead, nonnegative=True)
             _check_number("dt_stimulated", dt_stimulated, positive=True)
+            if da_max is not None:
+                _check_number("da_max", da_max, positive=True)
         # step lengths (in dt) that divide the recording intervals, so that steps of one length tile them
         # exactly and a block keeps one step length (and its Jacobian) for as long as it rests
         base = math.gcd(every, every_murf)
@@ -762,6 +767,11 @@ class Fibre:
             best_k = best_k.astype(np.int64)
             above_b, done_b = above.view(np.uint8), done.view(np.uint8)  # the same memory as above and done
         tick, step, mult = 0, 0, 1  # time in multiples of dt; steps taken; this step's multiple of dt
+        use_da = adaptive and da_max is not None and len(murf_idx) > 0
+        if use_da:
+            A_last, a_tick = Y[murf_idx].copy(), 0
+            a_scale = np.maximum(np.abs(A_last).max(axis=1), 1e-300)
+            a_term = np.zeros(n)
         step_t, step_h = [], []  # start and length of each step (activation times)
         n_long = 0
         while tick < n_steps:
@@ -875,6 +885,18 @@ class Fibre:
                 else:
                     cap = block_caps_reference(rate, starts, level_arr, dv_max, dt)
                     grown = int(grow_step(mult, end, level_arr)) if cap.min() >= max_mult else 1
+                if use_da:  # the reaction steps also from the recorded states' rates (the diffusion's from V's)
+                    if end % every_murf == 0:  # every block has just reacted
+                        A_now = Y[murf_idx]
+                        np.maximum(a_scale, np.abs(A_now).max(axis=1), out=a_scale)
+                        a_term = (np.abs(A_now - A_last) / a_scale[:, None]).max(axis=0) * (
+                            dv_max / (da_max * (end - a_tick) * dt))
+                        A_last, a_tick = A_now.copy(), end
+                    both = np.maximum(np.abs(rate), a_term)
+                    if compiled_schedule:
+                        block_caps(both, starts, level_arr, dv_max, dt, cap)
+                    else:
+                        cap = block_caps_reference(both, starts, level_arr, dv_max, dt)
                 if cap[stim_block] > stim_level:
                     cap[stim_block] = stim_level
                 mult = min(grown, stim_level)
@@ -932,7 +954,8 @@ class Fibre:
                     "sigma_i": pr.sigma_i, "sigma_e": pr.sigma_e, "stimulus_current": pr.stimulus_current,
                     "stimulus_duration": pr.stimulus_duration, "duration": duration, "adaptive": bool(adaptive)}
         if adaptive:
-            settings.update(dt_max=max_mult * dt, dv_max=dv_max, lead=lead, dt_stimulated=stim_level * dt)
+            settings.update(dt_max=max_mult * dt, dv_max=dv_max, lead=lead, dt_stimulated=stim_level * dt,
+                            da_max=da_max if use_da else None)
         return FibreResult(
             model=k.name, x=self.x, t=np.array(rec_t), V=np.array(rec_V), phi_e=np.array(rec_phi),
             t_murf=np.array(murf_t), murf={name: np.array([m[i] for m in murf]) for i, name in enumerate(self.roles.recorded)},

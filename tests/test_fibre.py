@@ -453,7 +453,7 @@ def test_the_stimulated_blocks_short_steps_keep_its_node_on_the_fixed_step():
         return max(np.max(np.abs(ad.murf[n][:, s] - a[:, s])) / np.ptp(a) for n, a in fixed.murf.items())
 
     assert error_at_the_stimulated_node() < 0.0006
-    assert error_at_the_stimulated_node(dt_stimulated=0.5, dt_max=0.5) > 0.0015  # what the short steps there remove
+    assert error_at_the_stimulated_node(dt_stimulated=0.5) > 0.0015  # what the short steps there remove
 
 
 # -- the pulse in the diffusion step (stimulus_step="diffusion") ------------------------------------------------
@@ -513,11 +513,11 @@ def test_the_pulse_in_the_diffusion_step_converges_at_the_stimulated_node():
 
 
 def test_the_slow_fibres_crossbridge_states_do_not_drift_from_the_fixed_step_pulse_by_pulse():
-    """With reaction steps of up to 0.5 ms between APs, the slow model's A_1 and A_2 at the fibre's ends fell
-    behind the fixed step's a little more with every pulse (measured at rest, just before the next pulse;
-    on the 32 mm, 500 ms MURF that made the error against a fine reference at the ends larger than Heun's).
-    At most 0.1 ms (the default ``dt_max``) keeps them on it: 8 mm, 10 Hz, after two pulses, 0.002 % of
-    the range against 0.0095 %."""
+    """With reaction steps from V's rate alone (up to 0.5 ms between APs), the slow model's A_1 and A_2 at the
+    fibre's ends fell behind the fixed step's a little more with every pulse (measured at rest, just before
+    the next pulse; on the 32 mm, 500 ms MURF that made the error against a fine reference at the ends
+    larger than Heun's).  With the steps also bounded by the A's own rates (``da_max``, the default) they
+    stay on it: 8 mm, 10 Hz, after two pulses, 5.1e-5 of the range against 1.1e-4."""
     p = FibreParameters(length=8.0, dx=0.0625, stimulus_node="centre")
     firing = (0.5, 100.5)
     fixed = Fibre(SLOW, p, stimulus_step="diffusion").run(200.0, firing_times=firing, dt_record=1.0)
@@ -525,10 +525,13 @@ def test_the_slow_fibres_crossbridge_states_do_not_drift_from_the_fixed_step_pul
     def drift_at_the_ends(**kw):
         ad = Fibre(SLOW, p, stimulus_step="diffusion").run(200.0, firing_times=firing, dt_record=1.0, adaptive=True,
                                                            **kw)
+        assert ad.settings["da_max"] == kw.get("da_max", 0.003)
         return max(np.max(np.abs(ad.murf[n][-1, [0, -1]] - a[-1, [0, -1]])) / np.ptp(a) for n, a in fixed.murf.items())
 
-    assert drift_at_the_ends() < 4e-5
-    assert drift_at_the_ends(dt_max=0.5) > 7e-5
+    assert drift_at_the_ends() < 7e-5
+    assert drift_at_the_ends(da_max=None) > 9e-5
+    with pytest.raises(ValueError, match="da_max"):
+        Fibre(SLOW, p).run(1.0, adaptive=True, da_max=-1.0)
 
 
 def test_a_centre_stimulated_cv_is_the_end_stimulated_cv_over_the_same_distances():
