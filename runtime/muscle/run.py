@@ -47,7 +47,7 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     #                crossbridge_a2 = "xb/A_2" }   # a CellML file's roles (see docs/own_model.md)
     processes = 1              # worker processes for the MURFs
     adaptive = false           # true: multirate fibre steps at rest (Fibre.run(adaptive=True); several times
-                               # faster, A_1/A_2 within 0.3 % of the fixed step's range; docs/fibre.md)
+                               # faster, A_1/A_2 within 0.13 % of the fixed step's range; docs/fibre.md)
     stimulus_step = "reaction" # the splitting step that gets each pulse: "reaction" (the thesis) or
                                # "diffusion" (the stimulated node converges in dt; docs/fibre.md)
 
