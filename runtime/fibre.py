@@ -769,9 +769,9 @@ class Fibre:
         tick, step, mult = 0, 0, 1  # time in multiples of dt; steps taken; this step's multiple of dt
         use_da = adaptive and da_max is not None and len(murf_idx) > 0
         if use_da:
-            A_last, a_tick = Y[murf_idx].copy(), 0
+            A_last, a_tick = Y[murf_idx], 0  # (indexing with a list copies)
             a_scale = np.maximum(np.abs(A_last).max(axis=1), 1e-300)
-            a_term = np.zeros(n)
+            a_term, both = np.zeros(n), np.empty(n)
         step_t, step_h = [], []  # start and length of each step (activation times)
         n_long = 0
         while tick < n_steps:
@@ -891,8 +891,8 @@ class Fibre:
                         np.maximum(a_scale, np.abs(A_now).max(axis=1), out=a_scale)
                         a_term = (np.abs(A_now - A_last) / a_scale[:, None]).max(axis=0) * (
                             dv_max / (da_max * (end - a_tick) * dt))
-                        A_last, a_tick = A_now.copy(), end
-                    both = np.maximum(np.abs(rate), a_term)
+                        A_last, a_tick = A_now, end
+                    np.maximum(np.abs(rate, out=both), a_term, out=both)
                     if compiled_schedule:
                         block_caps(both, starts, level_arr, dv_max, dt, cap)
                     else:
