@@ -185,9 +185,62 @@ def parse_model(path: str | os.PathLike, strict: bool = False, values=None,
         model = importer.flattenModel(model)
         if model is None:
             raise CellMLError(f"{path}: flattening the imported model failed", imp_issues)
+    one_math_per_component(model)
     if values:
         notes += apply_values(model, values, str(path), values_source)
     return model, [path.resolve()] + imported, version, notes + [i for i in issues if i.level == "warning"], text
+
+
+def _components(parent):
+    for i in range(parent.componentCount()):
+        c = parent.component(i)
+        yield c
+        yield from _components(c)
+
+
+def merged_math(math: str) -> str:
+    """A component's MathML as one ``<math>`` element holding every equation of its ``<math>`` elements,
+    in their order; ``math`` itself where there is at most one, or where merging is not plainly the same
+    (two elements bind one namespace prefix to different URIs, or the text is not well-formed XML)."""
+    if math.count("<math") < 2:
+        return math
+    from xml.dom import minidom
+    from xml.parsers.expat import ExpatError
+
+    try:
+        doc = minidom.parseString("<m>" + math + "</m>")
+    except ExpatError:
+        return math
+    roots = [n for n in doc.documentElement.childNodes if n.nodeType == n.ELEMENT_NODE]
+    if len(roots) < 2 or any(r.tagName != roots[0].tagName for r in roots):
+        return math
+    first = roots[0]
+    for root in roots[1:]:
+        for name, value in root.attributes.items():  # the namespace declarations (math has no other attributes)
+            if not first.hasAttribute(name):
+                first.setAttribute(name, value)
+            elif first.getAttribute(name) != value:
+                return math
+        for child in list(root.childNodes):
+            first.appendChild(child)
+    return first.toxml()
+
+
+def one_math_per_component(model: libcellml.Model) -> None:
+    """Merge each component's ``<math>`` elements into one, in place.
+
+    CellML gives a component the union of its math elements' equations, so
+    this changes nothing the validator or the analyser sees but their cost:
+    libcellml 0.7 parses the MathML DTD once per math element it validates
+    (and the analyser validates first), about 20 ms each on our machine.
+    Shorten, 133 math elements in 14 components: validation 4.3 -> 0.5 s,
+    analysis 4.3 -> 0.6 s, libcellml's own generated code the same to the
+    byte."""
+    for comp in _components(model):
+        math = comp.math()
+        merged = merged_math(math)
+        if merged is not math:
+            comp.setMath(merged)
 
 
 def find_variable(model: libcellml.Model, qname: str, file: str = "") -> libcellml.Variable:

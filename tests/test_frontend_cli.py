@@ -172,3 +172,49 @@ def test_compile_timings_name_the_build_stages(tmp_path):
     for stage in ("generate, front end: analyse", "generate, lift", "build, compile", "build, verify import", "total"):
         assert stage in cold, cold
     assert warm.startswith("from the cache in") and "build, compile" in warm and "total" not in warm
+
+
+def test_math_elements_merged_per_component():
+    """Several <math> elements of a component become one holding every equation in order, with the union
+    of their namespace declarations; a prefix bound to two URIs is left alone."""
+    from xml.dom import minidom
+
+    from myoforge.codegen.frontend import merged_math
+
+    mml = "http://www.w3.org/1998/Math/MathML"
+    a = f'<math xmlns="{mml}"><apply id="a"><eq/><ci>x</ci><cn xmlns:c="urn:c" c:units="u">1</cn></apply></math>'
+    b = f'<math xmlns="{mml}" xmlns:c="urn:c">\n<apply id="b"><eq/><ci>y</ci><cn c:units="u">2</cn></apply></math>'
+    merged = merged_math(a + "\n" + b)
+    root = minidom.parseString(merged).documentElement
+    assert root.tagName == "math" and root.getAttribute("xmlns:c") == "urn:c"
+    assert [e.getAttribute("id") for e in root.getElementsByTagName("apply")] == ["a", "b"]
+    assert merged.count("<math") == 1
+    assert merged_math(a) is a
+    clash = b.replace("urn:c", "urn:other")
+    both = f'<math xmlns="{mml}" xmlns:c="urn:c"/>' + clash
+    assert merged_math(both) is both
+
+
+def test_merged_math_analyses_to_the_same_code(monkeypatch):
+    """libcellml's own generator writes the same C for a model analysed with its 8 math elements merged
+    into one (the merge changes what libcellml validates per element, not the model)."""
+    import libcellml
+
+    from myoforge.codegen import frontend
+
+    path = devset_model("0d-model-of-the-heart")
+
+    def generated():
+        model = frontend.parse_model(path)[0]
+        assert model.component(0).math().count("<math") in (1, 8)
+        analyser = libcellml.Analyser()
+        analyser.analyseModel(model)
+        assert analyser.errorCount() == 0
+        return model.component(0).math().count("<math"), libcellml.Generator().implementationCode(
+            analyser.analyserModel())
+
+    n_merged, merged = generated()
+    monkeypatch.setattr(frontend, "one_math_per_component", lambda model: None)
+    n_apart, apart = generated()
+    assert (n_merged, n_apart) == (1, 8)
+    assert merged == apart and "computeRates" in merged
