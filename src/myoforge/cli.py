@@ -624,9 +624,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _runtime_errors() -> tuple:
+    """The runtime's error class where the runtime was imported: a command that never imported it (compile,
+    generate, info) cannot have raised one, and does not pay the runtime's import (SciPy, 0.5 s)."""
+    errors = sys.modules.get("myoforge.runtime.errors")
+    return (errors.RuntimeErrorBase,) if errors is not None else ()
+
+
 def main(argv=None) -> int:
     from myoforge.codegen.errors import CodegenError
-    from myoforge.runtime.errors import RuntimeErrorBase
 
     args = build_parser().parse_args(argv)
     import signal
@@ -636,7 +642,7 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     try:
         return args.func(args)
-    except (CodegenError, RuntimeErrorBase, ValueError, KeyError, OSError) as exc:
+    except (CodegenError, ValueError, KeyError, OSError, *_runtime_errors()) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         print(f"myoforge: error: {msg}", file=sys.stderr)
         return 2
