@@ -54,6 +54,14 @@ KERNELS = (
                    "d output / d (states, parameters), CSR (dout_indptr, dout_indices)"),
 )
 BY_NAME = {k.name: k for k in KERNELS}
+# Not a kernel: the module's metadata (names, units, sparsity, roles) as one ASCII JSON string, printed into
+# the kernel source so that the Cython wrapper depends on the module's name alone (and can be cythonized
+# while the kernels are still being generated).
+METADATA = "metadata"
+
+
+def metadata_signature(prefix: str) -> str:
+    return f"const char *{prefix}_{METADATA}(void)"
 
 
 def c_signature(prefix: str, name: str) -> str:
@@ -86,8 +94,9 @@ def runtime_pxd() -> str:
 
 
 def cython_externs(prefix: str) -> str:
-    """The lines of the kernel module wrapper's ``cdef extern`` block that declare the kernels."""
-    return "\n".join(f"    void {prefix}_{k.name}({k.plain_args()})" for k in KERNELS)
+    """The lines of the kernel module wrapper's ``cdef extern`` block: the kernels and the metadata."""
+    return "\n".join([f"    void {prefix}_{k.name}({k.plain_args()})" for k in KERNELS]
+                     + [f"    const char *{prefix}_{METADATA}()"])
 
 
 def cython_capsules(prefix: str) -> str:

@@ -47,7 +47,7 @@ from .errors import CompileError
 log = logging.getLogger("myoforge.codegen")
 TIMINGS = "timings.json"  # in a cache entry: the seconds of each stage of the build that made it
 
-GENERATOR_VERSION = "0.4"  # 0.4: the NumPy-facing functions in the compiled-once binding (codegen/_binding.pyx); 0.3.1: long kernels in parts, long LU plans as tables; 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
+GENERATOR_VERSION = "0.5"  # 0.5: the metadata as <prefix>_metadata() in the kernel source, the wrapper from the module name alone; 0.4: the NumPy-facing functions in the compiled-once binding (codegen/_binding.pyx); 0.3.1: long kernels in parts, long LU plans as tables; 0.3: df/dp and output derivatives (sensitivities); 0.2: model roles
 # -mtune=generic: -march=native also tunes for the host, and on AMD Zen 3 (-mtune=znver3) gcc 12's RTL
 # combiner took 49 of 56 s on Shorten's batch LU factorisation (5 s with generic tuning); the kernels
 # run as fast either way (benchmarks/kernels.py on that host, within its noise).  The instruction set
@@ -240,12 +240,21 @@ def _compiler_failure(kernel_c: Path, output: str) -> str:
     return f"{what}, in {name}{size}{hint}"
 
 
-def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx: str) -> Path:
+def start_cython(build: Path, module_name: str, wrapper_pyx: str):
+    """Start Cython on the wrapper ``build/wrapper_pyx`` (to ``<module_name>_wrap.c``); returns (command,
+    process), for :func:`compile_extension`.  The wrapper depends on the module's name alone, so
+    :func:`build_cached` starts this before the kernels are generated."""
+    cmd = [sys.executable, "-m", "cython", "-3", "--fast-fail", wrapper_pyx, "-o", f"{module_name}_wrap.c"]
+    return cmd, _spawn(cmd, build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx: str, cython=None) -> Path:
     """Cythonize and compile sources in ``build``; return the extension's path.
 
     The kernel source is compiled as the translation units the printer cut it
     into (``-DMF_TU=k``, balanced by estimated compile time), all at once and
-    while Cython writes the wrapper: the C compiler is most of a cold build."""
+    while Cython writes the wrapper (``cython``: the job :func:`start_cython`
+    started, if it was started earlier): the C compiler is most of a cold build."""
     py_include = sysconfig.get_paths()["include"]
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     cc = compiler()
@@ -267,9 +276,8 @@ def compile_extension(build: Path, module_name: str, kernel_c: str, wrapper_pyx:
             raise CompileError(_compiler_failure(Path(build) / kernel_c, out), cmd, out)
 
     try:
-        cython_cmd = [sys.executable, "-m", "cython", "-3", "--fast-fail", wrapper_pyx, "-o", f"{module_name}_wrap.c"]
-        cython = _spawn(cython_cmd, build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        jobs.append((cython_cmd, cython))  # first: Cython and the wrapper's compile are the longest chain
+        cython_cmd, cython = cython if cython is not None else start_cython(build, module_name, wrapper_pyx)
+        jobs.append((cython_cmd, cython))
         for k in range(n_units):
             obj = Path(kernel_c).with_suffix(f".{k}.o" if n_units > 1 else ".o").name
             start([cc, "-c", "-fPIC", *kernel_cflags(), *([f"-DMF_TU={k}"] if n_units > 1 else []),
@@ -369,12 +377,14 @@ def _quarantine(root: Path, entry: Path, why: str) -> None:
                   "rebuilt", stacklevel=3)
 
 
-def build_cached(key: str, module_name: str, write_sources) -> object:
+def build_cached(key: str, module_name: str, write_kernels, wrapper_pyx: str) -> object:
     """Return the module for ``key`` from the cache, building it on a miss.
 
-    ``write_sources(folder) -> (kernel_c_name, wrapper_pyx_name)`` writes the
-    generated files; it is called only on a miss.  A damaged entry is moved
-    aside and rebuilt once (see the module docstring).
+    ``write_kernels(folder) -> kernel_c_name`` writes the generated kernel
+    source and header; it is called only on a miss, after Cython has been
+    started on ``wrapper_pyx`` (the wrapper's text), so the two run side by
+    side.  A damaged entry is moved aside and rebuilt once (see the module
+    docstring).
     """
     if key in _loaded:
         return _loaded[key]
@@ -391,7 +401,7 @@ def build_cached(key: str, module_name: str, write_sources) -> object:
                 if problem is not None and problem != "missing" and entry.exists():
                     _quarantine(root, entry, problem)
                 if problem is not None:
-                    _build_entry(root, entry, module_name, write_sources)
+                    _build_entry(root, entry, module_name, write_kernels, wrapper_pyx)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
         try:
@@ -413,13 +423,17 @@ def build_cached(key: str, module_name: str, write_sources) -> object:
     raise AssertionError("unreachable")
 
 
-def _build_entry(root: Path, entry: Path, module_name: str, write_sources):
+def _build_entry(root: Path, entry: Path, module_name: str, write_kernels, wrapper_pyx: str):
     tmp = Path(tempfile.mkdtemp(prefix=f"{entry.name}.tmp-", dir=root))
+    cython = None
     try:
         t0 = time.perf_counter()
-        kernel_c, wrapper_pyx = write_sources(tmp)
+        pyx = f"{module_name}.pyx"
+        (tmp / pyx).write_text(wrapper_pyx)
+        cython = start_cython(tmp, module_name, pyx)
+        kernel_c = write_kernels(tmp)
         t1 = time.perf_counter()
-        so = compile_extension(tmp, module_name, kernel_c, wrapper_pyx)
+        so = compile_extension(tmp, module_name, kernel_c, pyx, cython)
         for f in tmp.glob("*.o"):
             f.unlink()
         t2 = time.perf_counter()
@@ -434,6 +448,8 @@ def _build_entry(root: Path, entry: Path, module_name: str, write_sources):
             shutil.move(str(entry), str(root / f"{entry.name}.stale-{time.time_ns()}"))
         os.replace(tmp, entry)
     except BaseException:
+        if cython is not None:  # the generation failed or was interrupted: Cython is not left running
+            _end(cython[1])
         failed = root / f"{entry.name}.failed-{time.time_ns()}"
         try:
             os.replace(tmp, failed)

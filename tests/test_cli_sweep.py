@@ -194,7 +194,7 @@ def test_generate_takes_a_bundled_name_with_its_build_options(tmp_path, capsys):
     assert main(["generate", "shorten_fast", "-o", str(tmp_path)]) == 0
     header = (tmp_path / "shorten_fast_kernel.h").read_text()
     assert "MF_SHORTEN_FAST_N_STATES 56" in header and "MF_SHORTEN_FAST_N_INPUTS 1" in header  # I_HH, models.toml
-    assert "wal_environment/I_HH" in (tmp_path / "shorten_fast.pyx").read_text()
+    assert "wal_environment/I_HH" in (tmp_path / "shorten_fast_kernel.c").read_text()  # the metadata
 
 
 def test_roles_for_a_bundled_model_are_refused_not_ignored(capsys):

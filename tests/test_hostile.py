@@ -93,12 +93,14 @@ def test_file_name_cannot_break_out_of_comments(tmp_path):
     f.write_text(_model_with_names(("x", "k")))
     src = generate(f)
     for text in (src.kernel_c, src.kernel_h):
-        assert not any("int evil;" in line for line in text.splitlines()[1:])  # only in the banner comment
+        # only in the banner comment, and escaped in the metadata's C string literal
+        assert all(line.lstrip().startswith('"') for line in text.splitlines()[1:] if "int evil;" in line)
         banner = text.splitlines()[0]
         assert banner.startswith("/* Generated") and banner.endswith("*/") and "*/" not in banner[2:-2]
     assert not any(line.lstrip().startswith("int evil") for line in src.wrapper_pyx.splitlines())
     m = compiled(f)
     assert m.rhs(0.0, np.array([3.0]))[0] == -0.75
+    assert m.SOURCE == f.name  # the metadata string round-trips the name
 
 
 # -- fuzzing ---------------------------------------------------------------------------------
@@ -185,3 +187,20 @@ def test_a_file_whose_validation_would_take_unbounded_time_is_refused_quickly(tm
                  + "".join(f'<units name="u{i}"/>\n' for i in range(20000)) + "</model>\n")
     with pytest.raises(CellMLError, match=r"20000 units definitions, over the limit of 2000.*MYOFORGE_MAX_UNITS"):
         describe(f)  # libcellml's validator alone took 22 s on this file
+
+
+def test_c_string_literals_round_trip_through_the_compiler(tmp_path):
+    """The metadata's C string: quotes, backslashes, trigraphs (``??/`` is a backslash under -std=c99),
+    control characters and long text come back from a compiled program as they went in."""
+    import subprocess
+
+    from myoforge.codegen.build import compiler
+    from myoforge.codegen.printers.c import c_string_literals
+
+    text = 'a"b\\c??/d??=e\n\t\x01' + "".join(chr(c) for c in range(32, 127)) * 3 + '\\"'
+    prog = tmp_path / "s.c"
+    prog.write_text('#include <stdio.h>\nstatic const char s[] =\n' + "\n".join(c_string_literals(text))
+                    + ';\nint main(void) { fwrite(s, 1, sizeof s - 1, stdout); return 0; }\n')
+    exe = tmp_path / "s"
+    subprocess.run([compiler(), "-std=c99", "-Wall", "-Werror", str(prog), "-o", str(exe)], check=True)
+    assert subprocess.run([str(exe)], capture_output=True, check=True).stdout.decode("latin-1") == text

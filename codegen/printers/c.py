@@ -109,6 +109,30 @@ def c_identifier(name: str, taken: set) -> str:
     return ident
 
 
+def c_string_literals(text: str, width: int = 100) -> list:
+    """``text`` (ASCII) as adjacent C string literals of at most ``width`` characters of text each: quotes
+    and backslashes escaped, ``?`` as ``\\?`` (no trigraph), anything outside printable ASCII as an octal
+    escape."""
+    pieces, cur, n = [], [], 0
+    for ch in text:
+        if ch in '"\\?':
+            esc = "\\" + ch
+        elif " " <= ch <= "~":
+            esc = ch
+        else:
+            esc = f"\\{ord(ch):03o}" if ord(ch) < 256 else None
+            if esc is None:
+                raise ValueError("c_string_literals takes ASCII text")
+        cur.append(esc)
+        n += 1
+        if n >= width:
+            pieces.append('"' + "".join(cur) + '"')
+            cur, n = [], 0
+    if cur or not pieces:
+        pieces.append('"' + "".join(cur) + '"')
+    return pieces
+
+
 def comment_safe(text: str) -> str:
     """Text that can stand inside a C block comment."""
     return re.sub(r"[^A-Za-z0-9_./ \[\]();,:=+-]", "?", text).replace("*/", "?/")
@@ -359,6 +383,7 @@ class KernelSource:
             "",
         ]
         lines += [sig + ";" for sig in self.signatures().values()]
+        lines += [abi.metadata_signature(self.prefix) + ";"]
         lines += [f"extern const int {self.prefix}_jac_indptr[{ir.n_states + 1}];",
                   f"extern const int {self.prefix}_jac_indices[{max(nnz, 1)}];"]
         for name, ptr, idx in self._sensitivity_patterns():
@@ -376,7 +401,8 @@ class KernelSource:
         return [("dfdp", jac.pointers(jac.p_cols, n_p), list(jac.p_rows) or [0]),
                 ("dout", jac.pointers(jac.out_rows, n_o), list(jac.out_cols) or [0])]
 
-    def source(self, banner: str, header_name: str) -> str:
+    def source(self, banner: str, header_name: str, metadata_json: str = "{}") -> str:
+        """The kernel source; ``metadata_json`` (ASCII JSON) is what ``<prefix>_metadata()`` returns."""
         ir = self.ir
         sig = self.signatures()
         out = [f"/* {comment_safe(banner)} */", f'#include "{header_name}"', PREAMBLE]
@@ -390,6 +416,14 @@ class KernelSource:
         for name, ptr, idx in self._sensitivity_patterns():
             out.append(f"const int {self.prefix}_{name}_indptr[{len(ptr)}] = {{{', '.join(map(str, ptr))}}};")
             out.append(f"const int {self.prefix}_{name}_indices[{len(idx)}] = {{{', '.join(map(str, idx))}}};")
+        out.append("/* the module's metadata, for the wrapper (codegen/printers/metadata.py) */")
+        out.append(f"{abi.metadata_signature(self.prefix)}")
+        out.append("{")
+        out.append("    static const char text[] =")
+        out += [f"        {piece}" for piece in c_string_literals(metadata_json)]
+        out[-1] += ";"
+        out.append("    return text;")
+        out.append("}")
         out.append("#endif")
         out.append("")
         out += self._emit_nla()
