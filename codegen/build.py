@@ -377,13 +377,13 @@ def _quarantine(root: Path, entry: Path, why: str) -> None:
                   "rebuilt", stacklevel=3)
 
 
-def build_cached(key: str, module_name: str, write_kernels, wrapper_pyx: str) -> object:
+def build_cached(key: str, module_name: str, write_kernels, wrapper) -> object:
     """Return the module for ``key`` from the cache, building it on a miss.
 
     ``write_kernels(folder) -> kernel_c_name`` writes the generated kernel
     source and header; it is called only on a miss, after Cython has been
-    started on ``wrapper_pyx`` (the wrapper's text), so the two run side by
-    side.  A damaged entry is moved aside and rebuilt once (see the module
+    started on ``wrapper()`` (the wrapper's text, printed only on a miss too),
+    so the two run side by side.  A damaged entry is moved aside and rebuilt once (see the module
     docstring).
     """
     if key in _loaded:
@@ -401,7 +401,7 @@ def build_cached(key: str, module_name: str, write_kernels, wrapper_pyx: str) ->
                 if problem is not None and problem != "missing" and entry.exists():
                     _quarantine(root, entry, problem)
                 if problem is not None:
-                    _build_entry(root, entry, module_name, write_kernels, wrapper_pyx)
+                    _build_entry(root, entry, module_name, write_kernels, wrapper)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
         try:
@@ -423,13 +423,13 @@ def build_cached(key: str, module_name: str, write_kernels, wrapper_pyx: str) ->
     raise AssertionError("unreachable")
 
 
-def _build_entry(root: Path, entry: Path, module_name: str, write_kernels, wrapper_pyx: str):
+def _build_entry(root: Path, entry: Path, module_name: str, write_kernels, wrapper):
     tmp = Path(tempfile.mkdtemp(prefix=f"{entry.name}.tmp-", dir=root))
     cython = None
     try:
         t0 = time.perf_counter()
         pyx = f"{module_name}.pyx"
-        (tmp / pyx).write_text(wrapper_pyx)
+        (tmp / pyx).write_text(wrapper())
         cython = start_cython(tmp, module_name, pyx)
         kernel_c = write_kernels(tmp)
         t1 = time.perf_counter()

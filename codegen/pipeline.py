@@ -339,7 +339,7 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
         return name
 
     # the wrapper is cythonized while the kernels are generated
-    return build.build_cached(key, module_name, write_kernels, wrapper_for(module_name, path.name))
+    return build.build_cached(key, module_name, write_kernels, lambda: wrapper_for(module_name, path.name))
 
 
 def describe(path, strict: bool = False, parameter_file=None, roles=None) -> dict:

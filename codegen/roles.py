@@ -33,8 +33,6 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
-import libcellml
-
 from .errors import CellMLError
 
 OXMETA = "https://chaste.comlab.ox.ac.uk/cellml/ns/oxford-metadata#"
@@ -44,6 +42,8 @@ BQBIOL_IS = "{http://biomodels.net/biology-qualifiers/}is"
 
 def _units(name, *parts):
     """A libcellml Units from (base, prefix, exponent) parts."""
+    import libcellml  # here, not at the top: a cache hit reads this module (role sources) without libcellml
+
     u = libcellml.Units(name)
     for base, prefix, exponent in parts:
         u.addUnit(base, prefix, float(exponent))
@@ -167,6 +167,8 @@ def _units_of(model, var):
 
 def conversion(model, var, role: str):
     """(runtime units, factor) for ``var`` in ``role``, or (None, None) if no runtime units convert."""
+    import libcellml
+
     rt = _runtime_units()
     mine = _units_of(model, var)
     if mine is None:

@@ -281,3 +281,19 @@ def test_kill_9_of_check_ends_its_workers_and_their_compilers(tmp_path):
 
     folder = tmp_path / "models"
     _kill_9_leaves_no_compiler(tmp_path, [sys.executable, "-m", "myoforge", "check", str(folder), "--quiet"], folder)
+
+
+def test_a_cache_hit_imports_neither_sympy_nor_libcellml(tmp_path):
+    """A hit costs a hash of the files and an import: the generator's heavy stages (and the wrapper printer,
+    which would import sympy) are not imported by a process that only loads a built model."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from myoforge.codegen import compile_model; compile_model(sys.argv[1]); "
+            "print(sorted(m for m in ('sympy', 'libcellml') if m in sys.modules))")
+    env = dict(os.environ, MYOFORGE_CACHE_DIR=str(tmp_path))
+    run = [sys.executable, "-c", code, str(MODEL)]
+    subprocess.run(run, env=env, capture_output=True, text=True, check=True)  # the build
+    assert len([d for d in tmp_path.iterdir() if d.is_dir()]) == 1
+    hit = subprocess.run(run, env=env, capture_output=True, text=True, check=True).stdout.split("\n")[-2]
+    assert hit == "[]"

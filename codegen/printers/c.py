@@ -35,6 +35,7 @@ from ..errors import CodegenError
 from ..functions import NlaSolveBase
 from .. import abi
 from ..ir import dependency_order
+from .text import c_string_literals, comment_safe
 
 PREAMBLE = r"""
 #if defined(MYOFORGE_SIMD_MATH) && defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(__FAST_MATH__)
@@ -107,35 +108,6 @@ def c_identifier(name: str, taken: set) -> str:
         k += 1
     taken.add(ident)
     return ident
-
-
-def c_string_literals(text: str, width: int = 100) -> list:
-    """``text`` (ASCII) as adjacent C string literals of at most ``width`` characters of text each: quotes
-    and backslashes escaped, ``?`` as ``\\?`` (no trigraph), anything outside printable ASCII as an octal
-    escape."""
-    pieces, cur, n = [], [], 0
-    for ch in text:
-        if ch in '"\\?':
-            esc = "\\" + ch
-        elif " " <= ch <= "~":
-            esc = ch
-        else:
-            esc = f"\\{ord(ch):03o}" if ord(ch) < 256 else None
-            if esc is None:
-                raise ValueError("c_string_literals takes ASCII text")
-        cur.append(esc)
-        n += 1
-        if n >= width:
-            pieces.append('"' + "".join(cur) + '"')
-            cur, n = [], 0
-    if cur or not pieces:
-        pieces.append('"' + "".join(cur) + '"')
-    return pieces
-
-
-def comment_safe(text: str) -> str:
-    """Text that can stand inside a C block comment."""
-    return re.sub(r"[^A-Za-z0-9_./ \[\]();,:=+-]", "?", text).replace("*/", "?/")
 
 
 class CKernelPrinter(C99CodePrinter):

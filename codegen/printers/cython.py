@@ -16,7 +16,7 @@ cythonizes it while the kernels are still being generated.
 from __future__ import annotations
 
 from .. import abi
-from .c import comment_safe
+from .text import comment_safe
 
 TEMPLATE = r'''# {banner}
 # cython: language_level=3
