@@ -1,9 +1,10 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
 """The Python face of every kernel module, compiled once with the package.
 
-A generated kernel module is its C kernels plus a small Cython wrapper that
-holds the model's metadata (one JSON literal) and offers the kernels as
-PyCapsules (``c_functions()``); at import it calls :func:`install`, which
+A generated kernel module is its C kernels (with the model's metadata, one
+JSON string from ``<prefix>_metadata()``) plus a small Cython wrapper that
+offers the kernels as PyCapsules (``c_functions()``); at import it calls
+:func:`install` with the capsules and the parsed metadata, which
 fills the module's namespace with the constants (``N_STATES``,
 ``STATE_NAMES``, ...) and the NumPy-facing functions (``rhs``,
 ``jacobian_values``, ``rhs_batch``, ...) defined here once, calling the
