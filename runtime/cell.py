@@ -164,6 +164,11 @@ def simulate(
         a positive weight for states that are 0).
     max_step:
         Largest step (0: no limit).
+    max_steps_per_segment:
+        The step budget: a run that needs more stops with an IntegrationError
+        instead of creeping on (a model stuck in tiny steps).  CVODE counts the
+        steps of each segment between protocol edges; LSODA (ODEPACK's
+        ``mxstep``) those to each output time.
     backend:
         ``"lsoda"`` (ODEPACK LSODA via SciPy: Adams/BDF switching as in the
         thesis, always available, the RHS called from Python), ``"cvode"``

@@ -291,7 +291,18 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
         for (;;) {
             int has_out = k_out < pb->n_out && pb->t_out[k_out] <= b;
             double tout = has_out ? pb->t_out[k_out] : b;
+            /* the step budget is the segment's (CVODE's own is per call, i.e. per output time) */
+            long used = 0;
+            CVodeGetNumSteps(mem, &used);
+            CHECK(CVodeSetMaxNumSteps(mem, used < pb->max_steps ? pb->max_steps - used : 1), "CVodeSetMaxNumSteps");
             int flag = CVode(mem, tout, yv, &t, CV_NORMAL);
+            if (flag == CV_TOO_MUCH_WORK) {
+                snprintf(message, message_len, "CV_TOO_MUCH_WORK: %ld steps in the segment [%g, %g] ms without "
+                         "reaching its end (max_steps_per_segment)", pb->max_steps, a, b);
+                *t_fail = t;
+                status = 1;
+                goto segment_stats;
+            }
             if (flag < 0) {
                 snprintf(message, message_len, "%s%s%s", CVodeGetReturnFlagName(flag),
                          last_error[0] ? ": " : "", last_error);

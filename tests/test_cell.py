@@ -116,7 +116,10 @@ def test_reference_trace(name, backend, shorten_module):
         kernel = Kernel(compiled(ROOT / "cellml_models" / f"{name}.cellml", inputs=["wal_environment/I_HH"]))
     ref = np.load(REFERENCE / f"{name}.npz")
     assert list(ref["state_names"]) == list(kernel.state_names)
-    r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend=backend)
+    # a step budget per segment (these runs take 8,000-14,000 steps in 18 segments): a run that creeps on in
+    # tiny steps fails instead of taking minutes
+    r = simulate(kernel, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-8, atol=1e-10, backend=backend,
+                 max_steps_per_segment=20000)
     assert r.stats["backend"] == backend
     span = np.ptp(ref["states"], axis=0)
     span[span == 0] = 1.0
@@ -149,6 +152,18 @@ def test_protocol_values_match_value_at_every_time(kernel):
               Builtin(kernel, 0), Function(np.sin)]
     for pr in protos:
         np.testing.assert_array_equal(pr.values(t), [pr.value(x) for x in t], err_msg=repr(pr))
+
+
+@needs_cvode
+def test_cvode_step_budget_is_per_segment(kernel):
+    """``max_steps_per_segment`` bounds a segment's steps, not the steps to each output time (CVODE's own
+    mxstep): 300 steps cannot reach the end of the first 49.5 ms rest, though no 0.1 ms output interval
+    needs nearly that many."""
+    t = np.arange(0.0, 50.01, 0.1)
+    ok = simulate(kernel, 50.0, t_eval=t, backend="cvode")
+    assert ok.stats["steps"] > 300
+    with pytest.raises(IntegrationError, match=r"CV_TOO_MUCH_WORK: 300 steps in the segment \[0.5, 50\] ms"):
+        simulate(kernel, 50.0, t_eval=t, backend="cvode", max_steps_per_segment=300)
 
 
 @needs_cvode
