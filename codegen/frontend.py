@@ -249,17 +249,7 @@ def find_variable(model: libcellml.Model, qname: str, file: str = "") -> libcell
         raise CellMLError(f"variable name '{qname}' must be written as component/variable")
     comp_name, var_name = qname.rsplit("/", 1)
 
-    def search(parent):
-        for i in range(parent.componentCount()):
-            c = parent.component(i)
-            if c.name() == comp_name:
-                return c
-            found = search(c)
-            if found is not None:
-                return found
-        return None
-
-    comp = search(model)
+    comp = next((c for c in _components(model) if c.name() == comp_name), None)
     if comp is None:
         raise CellMLError(f"{file or '<model>'}: no component '{comp_name}' (asked for '{qname}')")
     var = comp.variable(var_name)
