@@ -197,15 +197,17 @@ def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
 def reaction_against_splitting(duration):
     """Whether a more accurate reaction step brings the fast MURF (40 Hz, centre stimulus) closer to the
     fine references: SDIRK2 with one step per dt = 0.01, with 4 sub-steps, and Heun with 40, each against
-    fixed-step runs at dt 0.005 and 0.0025 (all Godunov; the maximum over nodes and 1-ms samples of
-    |A_1 - A_1,ref| / range).  If the reaction step's error mattered, the sub-stepped runs would be closer."""
+    fixed-step runs at dt 0.005 and 0.0025 (all Godunov, the thesis' split of the pulse; the maximum over
+    nodes and 1-ms samples of |A_1 - A_1,ref| / range).  If the reaction step's error mattered, the
+    sub-stepped runs would be closer."""
     from myoforge.runtime.fibre import Fibre, FibreParameters
 
     p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
     firing = tuple(np.arange(0.0, duration, 25.0) + 0.5)
 
     def go(dt=0.01, **kw):
-        return Fibre("shorten_fast", p, dt=dt, **kw).run(duration, firing_times=firing, dt_record=1.0)
+        return Fibre("shorten_fast", p, dt=dt, stimulus_step="reaction", **kw).run(duration, firing_times=firing,
+                                                                                 dt_record=1.0)
 
     refs = {dt: go(dt) for dt in (0.005, 0.0025)}
 

@@ -385,7 +385,9 @@ def write_report(studies, out, report, folder):
              "experiments share `docs/experiments/base.toml`: the thesis' 5.2.1 setup (TA-like mesh, 2000 um "
              "fibres, grid points every 6.25 mm, 10 units, 70 % slow, territory density 0.01 /mm^2, slow units "
              "weighted proximally, physiological recruitment under the step-ramp E(t) from 0 to 1, T_phys 100 ms, "
-             "500 ms, 32 mm MURFs at 0.0625 mm), with the multirate MURF steps (`[murf] adaptive`) and the "
+             "500 ms, 32 mm MURFs at 0.0625 mm), with the multirate MURF steps (`[murf] adaptive`), the thesis' "
+             "split of each pulse (`[murf] stimulus_step = \"reaction\"`; the default gives it to the diffusion "
+             "step) and the "
              "bundled slow model (`cellml_models/shorten_slow_parameters.md`).", "",
              "**How to read the forces.**  Absolute forces differ from the thesis' (our mesh, material constants and "
              "soft ends: `docs/whole_muscle.md`), so trends, shapes and ratios are compared.  `ripple` is the RMS "

@@ -15,6 +15,9 @@ Strang splitting with Crank-Nicolson diffusion and the implicit phi_e
 coupling (second order in time), which gives the dt-converged CV of the
 model to compare the dt = 0.01 ms results and the thesis against; and the
 four combinations of diffusion integrator and phi_e coupling at dt = 0.01 ms.
+Every run gives the pulse to the reaction step, as the thesis does
+(``stimulus_step="reaction"``; the fibre's default gives it to the diffusion
+step), so CV(4.3)'s latency at the stimulus is the thesis' scheme's.
 Nothing here is tuned to the thesis' numbers.
 """
 from __future__ import annotations
@@ -32,7 +35,7 @@ DURATION = {"shorten_fast": 24.0, "shorten_slow": 32.0}
 def run(model, dx, splitting, dt=0.01, theta=1.0, coupling="lagged"):
     t0 = time.perf_counter()
     r = simulate_fibre(model, DURATION[model], dx=dx, dt=dt, splitting=splitting, theta=theta, coupling=coupling,
-                       dt_record=0.5)
+                       dt_record=0.5, stimulus_step="reaction")
     return r.conduction_velocity(8.0, 24.0), r.conduction_velocity_thesis(25.0), r.propagated_peak(), \
         time.perf_counter() - t0
 

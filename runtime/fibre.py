@@ -42,16 +42,17 @@ Crank-Nicolson, the diffusion steps during a stimulus pulse and the two after
 it are implicit Euler (Rannacher's start-up), because Crank-Nicolson rings on
 the stimulated node's spike.
 
-Stimulus: ``stimulus_step="reaction"`` (the thesis) gives the pulse to step 1,
-as the cell model's stimulus input.  ``"diffusion"`` gives it to step 2
-instead, as the source dt (I_s/Cm) M e_s on its right-hand side (the same
-charge), and the reaction sees no stimulus.  Both are consistent splittings
-of the same equations; they differ at the stimulated node.  There the
-reaction step drives V up by dt I_s/Cm (160 mV at dt = 0.01 ms), and the
-implicit diffusion takes most of it away again, so that node's ion channels
-see an overshoot that shrinks only with dt: its peak V is 56/65/70 mV at
-dt = 0.01/0.005/0.0025 ms against 73-74 mV with the pulse in the diffusion
-step (docs/fibre.md).  Everywhere else the two agree to the splitting error.
+Stimulus: ``stimulus_step="diffusion"`` (the default) gives the pulse to
+step 2, as the source dt (I_s/Cm) M e_s on its right-hand side, and the
+reaction sees no stimulus.  ``"reaction"`` (the thesis) gives the same
+charge to step 1 instead, as the cell model's stimulus input.  Both are
+consistent splittings of the same equations; they differ at the stimulated
+node.  With the thesis' split the reaction step drives V up there by
+dt I_s/Cm (160 mV at dt = 0.01 ms), and the implicit diffusion takes most
+of it away again, so that node's ion channels see an overshoot that shrinks
+only with dt: its peak V is 56/65/70 mV at dt = 0.01/0.005/0.0025 ms against
+73-74 mV with the pulse in the diffusion step, where it converges in dt
+(docs/fibre.md).  Everywhere else the two agree to the splitting error.
 
 Units, in one place.  Cell models: V [mV], t [ms], currents [uA/cm^2],
 C_m [uF/cm^2].  Tissue: x [mm], sigma [mS/mm], Am [1/mm], Cm [uF/mm^2],
@@ -387,16 +388,16 @@ class Fibre:
     (explicit, ``reaction_substeps`` per step) or ``"lsoda"`` (SciPy's
     LSODA per node on the compiled kernels, as the thesis; slow, for
     reference).  ``reaction_substeps`` splits each reaction step further.
-    ``stimulus_step`` is the splitting step that gets the pulse, ``"reaction"``
-    (the thesis) or ``"diffusion"`` (see the module docstring).
-    """
+    ``stimulus_step`` is the splitting step that gets the pulse, ``"diffusion"``
+    (default; the stimulated node converges in dt) or ``"reaction"`` (the
+    thesis; see the module docstring)."""
 
     def __init__(self, kernel, params: FibreParameters | None = None, *, dt: float = 0.01,
                  splitting: str = "godunov", theta: float = 1.0, coupling: str = "lagged",
                  reaction: str = "sdirk2", reaction_substeps: int = 1, lumped_mass: bool = False,
                  solver: str = "lapack", roles: CellRoles | None = None, cell_parameters=None,
                  newton_rtol: float = 1e-5, lsoda_tol: tuple = (1e-8, 1e-10), block: int = 16,
-                 max_jac_age: int = 5, check_units: bool = True, stimulus_step: str = "reaction"):
+                 max_jac_age: int = 5, check_units: bool = True, stimulus_step: str = "diffusion"):
         self.kernel = kernel if isinstance(kernel, Kernel) else Kernel(kernel)
         self.params = params or FibreParameters()
         if splitting not in SPLITTINGS:

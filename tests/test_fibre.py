@@ -298,14 +298,17 @@ def test_cli_simulate_fibre(tmp_path, capsys):
     assert rc == 0 and "conduction velocity" in text and out.exists() and (tmp_path / "f.png").exists()
     assert main(["simulate-fibre", "--dx", "0.3", "--duration", "1"]) == 2
     assert "does not divide" in capsys.readouterr().err
-    # the pulse in the diffusion step and adaptive steps reach the run (its saved settings say what ran)
+    # the default gives the pulse to the diffusion step; the thesis' split and adaptive steps reach the run
+    # (its saved settings say what ran)
     import json
 
-    assert main(["simulate-fibre", "--length", "4", "--dx", "0.25", "--duration", "3", "--stimulus-step", "diffusion",
-                 "--adaptive", "--save", str(out)]) == 0
-    assert "the pulse in the diffusion step, adaptive steps" in capsys.readouterr().out
     settings = json.loads(str(np.load(out)["meta"]))["settings"]
-    assert settings["stimulus_step"] == "diffusion" and settings["adaptive"] and settings["dv_max"] == 0.5
+    assert settings["stimulus_step"] == "diffusion" and not settings["adaptive"]
+    assert main(["simulate-fibre", "--length", "4", "--dx", "0.25", "--duration", "3", "--stimulus-step", "reaction",
+                 "--adaptive", "--save", str(out)]) == 0
+    assert "the pulse in the reaction step, adaptive steps" in capsys.readouterr().out
+    settings = json.loads(str(np.load(out)["meta"]))["settings"]
+    assert settings["stimulus_step"] == "reaction" and settings["adaptive"] and settings["dv_max"] == 0.5
 
 
 def test_bad_fibre_settings_are_clear():
@@ -441,14 +444,16 @@ def test_the_stimulated_blocks_short_steps_keep_its_node_on_the_fixed_step():
     relax in ways the dV/dt bound does not see: with that block's steps as long as the resting blocks' (0.5 ms)
     between pulses, its A drifted from the fixed step's pulse by pulse (0.41 % of their range on the 500 ms,
     40 Hz MURF, the largest difference on the fibre).  With at most ``dt_stimulated`` (0.05 ms) there, it stays
-    on the fixed step's (4 pulses, 8 mm: 0.02 % against 0.19 %)."""
+    on the fixed step's (4 pulses, 8 mm: 0.02 % against 0.19 %).  With the thesis' split of the pulse, which
+    makes that overshoot; with the pulse in the diffusion step (the default) the long steps there cost 0.08 %."""
     p = FibreParameters(length=8.0, dx=0.0625, stimulus_node="centre")
     firing = (0.5, 25.5, 50.5, 75.5)
-    fixed = Fibre(FAST, p).run(100.0, firing_times=firing, dt_record=1.0)
+    fixed = Fibre(FAST, p, stimulus_step="reaction").run(100.0, firing_times=firing, dt_record=1.0)
     s = fixed.stimulus_node
 
     def error_at_the_stimulated_node(**kw):
-        ad = Fibre(FAST, p).run(100.0, firing_times=firing, dt_record=1.0, adaptive=True, **kw)
+        ad = Fibre(FAST, p, stimulus_step="reaction").run(100.0, firing_times=firing, dt_record=1.0, adaptive=True,
+                                                          **kw)
         assert ad.settings["dt_stimulated"] == pytest.approx(kw.get("dt_stimulated", 0.05))
         return max(np.max(np.abs(ad.murf[n][:, s] - a[:, s])) / np.ptp(a) for n, a in fixed.murf.items())
 
@@ -556,10 +561,10 @@ def test_a_centre_stimulated_cv_is_the_end_stimulated_cv_over_the_same_distances
     (dict(), True),
     (dict(splitting="strang", theta=0.5, coupling="implicit"), False),
     (dict(lumped_mass=True), False),
-    (dict(stimulus_step="diffusion"), False),
-    (dict(stimulus_step="diffusion"), True),
-    (dict(stimulus_step="diffusion", splitting="strang", theta=0.5, coupling="implicit"), False),
-    (dict(stimulus_step="diffusion", lumped_mass=True), False),
+    (dict(stimulus_step="reaction"), False),
+    (dict(stimulus_step="reaction"), True),
+    (dict(stimulus_step="reaction", splitting="strang", theta=0.5, coupling="implicit"), False),
+    (dict(stimulus_step="reaction", lumped_mass=True), False),
 ])
 def test_the_compiled_diffusion_and_bookkeeping_give_the_numpy_results_to_the_bit(opts, adaptive):
     """FibreLinearAlgebra.diffuse and track_activation do the NumPy code's operations in its order: V, phi_e,

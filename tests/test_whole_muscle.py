@@ -329,18 +329,20 @@ def test_simulation_configuration_errors(tmp_path, text, message):
 
 
 def test_the_murfs_stimulus_step_reaches_the_fibre(tmp_path):
-    """[murf] stimulus_step = "diffusion" becomes a Fibre option of every MURF (and part of its cache key);
-    left out, the MURFs keep the thesis' split and get no option."""
+    """[murf] stimulus_step becomes a Fibre option of every MURF and part of its cache key; left out, the
+    MURFs give the pulse to the diffusion step (the default), and say so in the key."""
     from myoforge.runtime.muscle.run import load_configuration
     from myoforge.runtime.muscle.simulation import murf_origin
 
     p = tmp_path / "c.toml"
     settings = []
-    for text in ("[murf]\nstimulus_step = \"diffusion\"\n", ""):
+    for text in ("[murf]\nstimulus_step = \"reaction\"\n", "[murf]\nstimulus_step = \"diffusion\"\n", ""):
         p.write_text(text)
         settings.append(load_configuration(p)[1].murf_settings())
-    assert settings[0].options == {"stimulus_step": "diffusion"} and settings[1].options == {}
-    assert murf_origin(settings[0], False) != murf_origin(settings[1], False)
+    assert [s.options for s in settings] == [{"stimulus_step": "reaction"}, {"stimulus_step": "diffusion"},
+                                             {"stimulus_step": "diffusion"}]
+    thesis, diffusion, default = (murf_origin(s, False) for s in settings)
+    assert thesis != diffusion and default == diffusion
 
 
 # -- analysis (5.2, 5.4) ------------------------------------------------------------------------------

@@ -48,8 +48,8 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     processes = 1              # worker processes for the MURFs
     adaptive = false           # true: multirate fibre steps at rest (Fibre.run(adaptive=True); several times
                                # faster, A_1/A_2 within 0.13 % of the fixed step's range; docs/fibre.md)
-    stimulus_step = "reaction" # the splitting step that gets each pulse: "reaction" (the thesis) or
-                               # "diffusion" (the stimulated node converges in dt; docs/fibre.md)
+    stimulus_step = "diffusion" # the splitting step that gets each pulse: "diffusion" (the stimulated node
+                               # converges in dt) or "reaction" (the thesis; docs/fibre.md)
 
 Every value is checked (type, finite, range) and a bad one is refused with the file, the table and
 key and the reason.
@@ -181,7 +181,7 @@ class SimulationConfig:
                       "(frequency_hz, or a table with a frequency column)")
         if a.get("mode") == "fes" and drive == "table" and len(p["table"][0]) != 3:
             raise err("[protocol] table", "FES needs a frequency column: rows of [time ms, E, frequency Hz]")
-        if f.get("stimulus_step", "reaction") not in ("reaction", "diffusion"):
+        if f.get("stimulus_step", "diffusion") not in ("reaction", "diffusion"):
             raise err("[murf] stimulus_step", f"must be reaction or diffusion, got {f['stimulus_step']!r}")
         if m.get("attachments", "ends") not in ("ends", "aponeurosis", "aponeurosis_and_origins"):
             raise err("[mechanics] attachments", "must be ends, aponeurosis or aponeurosis_and_origins, got "
@@ -267,7 +267,7 @@ class SimulationConfig:
             models[kind] = model
         return MurfSettings(length=f.get("length_mm", 32.0), dx=f.get("dx_mm", 0.0625), dt=f.get("dt_ms", 0.01),
                             fast_model=models["fast"], slow_model=models["slow"], adaptive=f.get("adaptive", False),
-                            options={"stimulus_step": f["stimulus_step"]} if "stimulus_step" in f else {})
+                            options={"stimulus_step": f.get("stimulus_step", "diffusion")})
 
     def material(self):
         from ..mechanics import MuscleMaterial

@@ -547,9 +547,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--coupling", choices=("lagged", "implicit"), default="lagged",
                    help="phi_e in the diffusion step: from the previous step (thesis) or solved with it")
     s.add_argument("--reaction", choices=("sdirk2", "backward_euler", "heun", "lsoda"), default="sdirk2")
-    s.add_argument("--stimulus-step", choices=("reaction", "diffusion"), default="reaction",
-                   help="the splitting step that gets the pulse: reaction (the thesis) or diffusion (the stimulated "
-                        "node converges in dt; docs/fibre.md)")
+    s.add_argument("--stimulus-step", choices=("reaction", "diffusion"), default="diffusion",
+                   help="the splitting step that gets the pulse: diffusion (default; the stimulated node converges "
+                        "in dt) or reaction (the thesis; docs/fibre.md)")
     s.add_argument("--adaptive", action="store_true",
                    help="multirate steps at rest (Godunov, implicit-Euler diffusion, sdirk2 or backward_euler only)")
     s.add_argument("--dt-record", type=_number("positive"), default=0.1, help="ms between recorded V, phi_e (default 0.1)")
