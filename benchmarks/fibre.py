@@ -5,6 +5,7 @@
     python3 benchmarks/fibre.py --work-precision   # also CV error against cost, several splittings and dt
     python3 benchmarks/fibre.py --murf --murf-repeat 2 --heun-ms 500   # the whole-muscle MURFs, 500 ms trains:
                                    # fixed, adaptive and Heun (--stimulus-step reaction: the thesis' split)
+    python3 benchmarks/fibre.py --murf-pairs 5   # the MURFs' CPU ratio alone: 5 back-to-back fixed/adaptive pairs
 
 One core (the script pins itself to CPU 0 where it can).  Every path uses the
 same fibre: the thesis' tissue parameters, Godunov splitting at dt = 0.01 ms,
@@ -194,6 +195,36 @@ def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
         print(line)
 
 
+def murf_pairs(duration, pairs, stimulus_step="diffusion"):
+    """The CPU ratio of the MURF trains alone, as pairs: ``pairs`` fixed/adaptive pairs per train, each pair
+    run back to back (the order alternating), so that the host's drift over minutes shifts both runs of a
+    pair; the pair ratios and their median.  Also the ratio of the right-hand-side evaluations (cells x
+    calls), which does not depend on the host."""
+    from myoforge.runtime.fibre import Fibre, FibreParameters
+
+    p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
+    print()
+    print(f"MURF trains, {duration:g} ms, the pulse in the {stimulus_step} step: {pairs} fixed/adaptive pairs each")
+    print("| model, train | fixed CPU s | adaptive CPU s | pair ratios | median | RHS evaluations ratio |")
+    print("|---|---|---|---|---|---|")
+    for model, hz in (("shorten_slow", 10.0), ("shorten_fast", 40.0)):
+        firing = tuple(np.arange(0.0, duration, 1000.0 / hz) + 0.5)
+        cpu = {"fixed": [], "adaptive": []}
+        rhs = {}
+        for i in range(pairs):
+            order = ("fixed", "adaptive") if i % 2 == 0 else ("adaptive", "fixed")
+            for kind in order:
+                t0 = time.process_time()
+                r = Fibre(model, p, stimulus_step=stimulus_step).run(duration, firing_times=firing, dt_record=1.0,
+                                                                     adaptive=kind == "adaptive")
+                cpu[kind].append(time.process_time() - t0)
+                rhs[kind] = r.stats["reaction_rhs_cells"]
+        ratios = [f / a for f, a in zip(cpu["fixed"], cpu["adaptive"])]
+        print(f"| {model} {hz:g} Hz | {min(cpu['fixed']):.1f}-{max(cpu['fixed']):.1f} | "
+              f"{min(cpu['adaptive']):.1f}-{max(cpu['adaptive']):.1f} | {', '.join(f'{x:.2f}' for x in ratios)} | "
+              f"{np.median(ratios):.2f} | {rhs['fixed'] / rhs['adaptive']:.2f} |", flush=True)
+
+
 def reaction_against_splitting(duration):
     """Whether a more accurate reaction step brings the fast MURF (40 Hz, centre stimulus) closer to the
     fine references: SDIRK2 with one step per dt = 0.01, with 4 sub-steps, and Heun with 40, each against
@@ -234,6 +265,9 @@ def main():
     ap.add_argument("--murf-ms", type=float, default=500.0, help="length of the MURF trains (default 500)")
     ap.add_argument("--murf-repeat", type=int, default=1,
                     help="run fixed and adaptive this many times, alternating, and report the least CPU of each")
+    ap.add_argument("--murf-pairs", type=int, default=None, metavar="N",
+                    help="only: N fixed/adaptive pairs of each MURF train, run back to back, and the median CPU "
+                         "ratio (with the ratio of right-hand-side evaluations)")
     ap.add_argument("--stimulus-step", choices=("diffusion", "reaction"), default="diffusion",
                     help="with --murf: the splitting step that gets the pulse in every run (default diffusion; "
                          "reaction: the thesis' split, session 16's tables)")
@@ -249,6 +283,10 @@ def main():
     pinned = pin_one_core()
     if args.reaction_study_ms:
         reaction_against_splitting(args.reaction_study_ms)
+        return
+    if args.murf_pairs:
+        print(f"{'pinned to one core' if pinned else 'not pinned'}")
+        murf_pairs(args.murf_ms, args.murf_pairs, stimulus_step=args.stimulus_step)
         return
     if args.murf:
         print(f"{'pinned to one core' if pinned else 'not pinned'}")
