@@ -86,6 +86,8 @@ static int newton(const mf_batch_kernel *k, const mf_implicit_opts *o, mf_block 
         const double *restrict w = b->w;
         double worst = 0.0;
         int nan = 0;
+        /* max is exact and e >= 0, so the lanes' order does not change worst (bit for bit) */
+#pragma omp simd reduction(max:worst) reduction(|:nan)
         for (size_t i = 0; i < m; ++i) {
             z[i] += d[i];
             const double e = fabs(d[i]) * w[i];
