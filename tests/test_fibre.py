@@ -505,6 +505,8 @@ def test_the_pulse_in_the_diffusion_step_converges_at_the_stimulated_node():
     peak = {(split, dt): Fibre(FAST, p, dt=dt, stimulus_step=split).run(4.0, dt_record=0.5).peak_V
             for split in ("reaction", "diffusion") for dt in (0.01, 0.005, 0.0025)}
     s = Fibre(FAST, p).stim_node
+    # the default is the split that converges
+    assert np.array_equal(Fibre(FAST, p).run(4.0, dt_record=0.5).peak_V, peak["diffusion", 0.01])
     d = {dt: peak["diffusion", dt][s] for dt in (0.01, 0.005, 0.0025)}
     r = {dt: peak["reaction", dt][s] for dt in (0.01, 0.005, 0.0025)}
     assert abs(d[0.01] - d[0.0025]) < 2.0 and abs(r[0.01] - r[0.0025]) > 8.0

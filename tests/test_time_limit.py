@@ -10,7 +10,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_a_hanging_test_ends_the_run_with_its_stack(tmp_path):
+def test_a_hanging_test_ends_the_run_with_its_stack(tmp_path, pytestconfig):
+    # this suite runs under the limit, by the thread method (a hang in C with the GIL released)
+    assert 0 < float(pytestconfig.getini("timeout")) <= 1800 and pytestconfig.getini("timeout_method") == "thread"
     (tmp_path / "test_hang.py").write_text("import time\n\n\ndef test_hang():\n    time.sleep(120)\n")
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c", str(ROOT / "pyproject.toml"),
