@@ -108,6 +108,17 @@ def work_precision(duration):
                   flush=True)
 
 
+MURF_TRAINS = (("shorten_slow", 10.0), ("shorten_fast", 40.0))  # the models and firing rates of the MURF trains
+
+
+def murf_case(hz, duration):
+    """The MURF a whole-muscle run uses (32 mm at 0.0625 mm, centre stimulus) and its train's firing times."""
+    from myoforge.runtime.fibre import FibreParameters
+
+    p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
+    return p, tuple(np.arange(0.0, duration, 1000.0 / hz) + 0.5)
+
+
 def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
     """The MURFs a whole-muscle run uses (32 mm, centre-stimulated, 10 Hz slow and 40 Hz fast trains): fixed
     dt = 0.01 against adaptive multirate steps (Fibre.run(adaptive=True)) and explicit Heun at its stable
@@ -118,9 +129,8 @@ def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
     the splitting step that gets the pulse in every run, the reference's included (Fibre(stimulus_step=...);
     "reaction" is the thesis' split, under which the stimulated node converges only at first order in dt and
     the dt 0.005 reference is 0.7 % from a dt 0.0025 run there; docs/fibre.md)."""
-    from myoforge.runtime.fibre import Fibre, FibreParameters
+    from myoforge.runtime.fibre import Fibre
 
-    p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
     print()
     print(f"MURF trains, 32 mm, 513 nodes, centre stimulus, {duration:g} ms, the pulse in the {stimulus_step} step; "
           "errors against fixed dt = 0.005 ms" + (f"; fixed and adaptive CPU: the least of {repeat} runs" if repeat > 1
@@ -129,8 +139,8 @@ def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
     print("|---|---|---|---|---|---|---|")
     notes = []
     where = []  # the same errors without the stimulated node, and of the fibre-mean A
-    for model, hz in (("shorten_slow", 10.0), ("shorten_fast", 40.0)):
-        firing = tuple(np.arange(0.0, duration, 1000.0 / hz) + 0.5)
+    for model, hz in MURF_TRAINS:
+        p, firing = murf_case(hz, duration)
 
         def go(span=duration, dt=0.01, **kw):
             t0 = time.process_time()
@@ -200,15 +210,14 @@ def murf_pairs(duration, pairs, stimulus_step="diffusion"):
     run back to back (the order alternating), so that the host's drift over minutes shifts both runs of a
     pair; the pair ratios and their median.  Also the ratio of the right-hand-side evaluations (cells x
     calls), which does not depend on the host."""
-    from myoforge.runtime.fibre import Fibre, FibreParameters
+    from myoforge.runtime.fibre import Fibre
 
-    p = FibreParameters(length=32.0, dx=0.0625, stimulus_node="centre")
     print()
     print(f"MURF trains, {duration:g} ms, the pulse in the {stimulus_step} step: {pairs} fixed/adaptive pairs each")
     print("| model, train | fixed CPU s | adaptive CPU s | pair ratios | median | RHS evaluations ratio |")
     print("|---|---|---|---|---|---|")
-    for model, hz in (("shorten_slow", 10.0), ("shorten_fast", 40.0)):
-        firing = tuple(np.arange(0.0, duration, 1000.0 / hz) + 0.5)
+    for model, hz in MURF_TRAINS:
+        p, firing = murf_case(hz, duration)
         cpu = {"fixed": [], "adaptive": []}
         rhs = {}
         for i in range(pairs):

@@ -181,7 +181,7 @@ class SimulationConfig:
                       "(frequency_hz, or a table with a frequency column)")
         if a.get("mode") == "fes" and drive == "table" and len(p["table"][0]) != 3:
             raise err("[protocol] table", "FES needs a frequency column: rows of [time ms, E, frequency Hz]")
-        if f.get("stimulus_step", "diffusion") not in ("reaction", "diffusion"):
+        if "stimulus_step" in f and f["stimulus_step"] not in ("reaction", "diffusion"):
             raise err("[murf] stimulus_step", f"must be reaction or diffusion, got {f['stimulus_step']!r}")
         if m.get("attachments", "ends") not in ("ends", "aponeurosis", "aponeurosis_and_origins"):
             raise err("[mechanics] attachments", "must be ends, aponeurosis or aponeurosis_and_origins, got "
