@@ -192,8 +192,12 @@ def murf_trains(duration, heun_ms, repeat=1, stimulus_step="diffusion"):
                   f"{cv:+.3f} |", flush=True)
         (_, fx, _), (_, ad, _) = rows
         vs = [100 * np.max(np.abs(ad.murf[n] - fx.murf[n])) / (fx.murf[n].max() - fx.murf[n].min()) for n in fx.murf]
+        try:
+            cv = f"{100 * (ad.conduction_velocity() / fx.conduction_velocity() - 1):+.4f} %"
+        except ValueError:  # a train too short for the wave to cross the CV window
+            cv = "n/a"
         notes.append(f"{model} {hz:g} Hz: adaptive against fixed dt 0.01: A_1 {vs[0]:.3f} %, A_2 {vs[1]:.3f} % of "
-                     f"range, CV {100 * (ad.conduction_velocity() / fx.conduction_velocity() - 1):+.4f} %")
+                     f"range, CV {cv}")
     print()
     print("Where the errors are: the same maxima without the stimulated node, and the error of the fibre-mean A "
           "(% of its range)")
