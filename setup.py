@@ -95,7 +95,10 @@ class BuildKernels(build_ext):
             include_dirs=["runtime", abi_dir], extra_compile_args=[*codegen.build.kernel_cflags(), "-fno-wrapv"],
         ))
         exts.append(Extension(
-            "myoforge.runtime._fibre_step", ["runtime/_fibre_step.pyx"], extra_compile_args=["-O2"],
+            # the kernels' flags too: the diffusion step's loops over the nodes vectorised, no FMA contraction, so
+            # the same bits as the NumPy step it replaces
+            "myoforge.runtime._fibre_step", ["runtime/_fibre_step.pyx"],
+            extra_compile_args=[*codegen.build.kernel_cflags(), "-fno-wrapv"],
         ))
         cvode = cvode_extension(abi_dir, codegen.build.kernel_cflags())
         if cvode is not None:

@@ -167,10 +167,12 @@ cdef class BatchStepper:
         return None
 
     def advance_segments(self, const int[::1] start, const int[::1] end, const double[::1] t0, const double[::1] h,
-                         double[:, ::1] y, const double[:, ::1] p, const double[:, ::1] u, int nsub=1):
+                         double[:, ::1] y, const double[:, ::1] p, const double[:, ::1] u, int nsub=1,
+                         int count=-1):
         """Advance the cells [start[i], end[i]) of y (N_STATES, n) over [t0[i], t0[i] + h[i]], in place, for every
         segment with h[i] > 0 (implicit methods only).  Each start must be a multiple of the block size; each block
-        of cells keeps its Jacobian and LU between calls as with :meth:`advance` on the same n.
+        of cells keeps its Jacobian and LU between calls as with :meth:`advance` on the same n.  ``count`` >= 0:
+        the first ``count`` segments only (the arrays may be longer).
 
         Returns None, or (t_fail, cell) where a step could not be completed (cell: a column of y)."""
         cdef int n = y.shape[1], nseg = start.shape[0], i
@@ -178,7 +180,11 @@ cdef class BatchStepper:
         self._check(y, p, u)
         if not self.o.method:
             raise ValueError("advance_segments needs an implicit method")
-        if end.shape[0] != nseg or t0.shape[0] != nseg or h.shape[0] != nseg:
+        if count >= 0:
+            if count > nseg or end.shape[0] < count or t0.shape[0] < count or h.shape[0] < count:
+                raise ValueError(f"count {count} is more than the segments given")
+            nseg = count
+        elif end.shape[0] != nseg or t0.shape[0] != nseg or h.shape[0] != nseg:
             raise ValueError("start, end, t0 and h must have one entry per segment")
         for i in range(nseg):
             if not (0 <= start[i] <= end[i] <= n) or start[i] % cap:

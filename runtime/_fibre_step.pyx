@@ -197,40 +197,83 @@ def grow_level(long m, long at, const long[::1] levels):
     return _grow(m, at, levels)
 
 
-def block_caps(const double[::1] rate, const long[::1] starts, const long[::1] levels, double dv_max, double dt,
-               long[::1] cap):
-    """Each block's longest step: cap[b] = the longest of ``levels`` with L <= dv_max / (dt max|rate|) over the
-    block's nodes (from starts[b] to the next start; the first level if none).  Returns min(cap)."""
+cdef long _block_caps(const double[::1] rate, const long[::1] starts, const long[::1] levels, double dv_max, double dt,
+                      long[::1] cap) noexcept nogil:
+    """block_caps without its checks."""
     cdef Py_ssize_t n = rate.shape[0], nb = starts.shape[0], nl = levels.shape[0], b, i, k, stop
     cdef double fastest, x, r
     cdef long least = 0
-    if cap.shape[0] != nb or nl == 0 or nb == 0:
+    for b in range(nb):
+        stop = starts[b + 1] if b + 1 < nb else n
+        fastest = fabs(rate[starts[b]])
+        for i in range(starts[b] + 1, stop):
+            r = fabs(rate[i])
+            if r > fastest:
+                fastest = r
+        if not (fastest >= 1e-300):  # np.maximum(..., 1e-300)
+            fastest = 1e-300
+        x = dv_max / (dt * fastest)
+        k = 0
+        while k < nl and levels[k] <= x:  # np.searchsorted(levels, x, side="right")
+            k += 1
+        cap[b] = levels[k - 1 if k > 0 else 0]
+        if b == 0 or cap[b] < least:
+            least = cap[b]
+    return least
+
+
+cdef int _check_blocks(Py_ssize_t n, const long[::1] starts, Py_ssize_t n_levels, Py_ssize_t n_cap) except -1:
+    cdef Py_ssize_t nb = starts.shape[0], b, stop
+    if n_cap != nb or n_levels == 0 or nb == 0:
         raise ValueError("block_caps: cap needs one entry per block, and levels must not be empty")
     for b in range(nb):
         stop = starts[b + 1] if b + 1 < nb else n
         if not (0 <= starts[b] < stop <= n):
             raise ValueError(f"block_caps: block {b} starts at {starts[b]}, not inside [0, {n}) before the next")
+    return 0
+
+
+def block_caps(const double[::1] rate, const long[::1] starts, const long[::1] levels, double dv_max, double dt,
+               long[::1] cap):
+    """Each block's longest step: cap[b] = the longest of ``levels`` with L <= dv_max / (dt max|rate|) over the
+    block's nodes (from starts[b] to the next start; the first level if none).  Returns min(cap)."""
+    _check_blocks(rate.shape[0], starts, levels.shape[0], cap.shape[0])
+    cdef long least
     with nogil:
-        for b in range(nb):
-            stop = starts[b + 1] if b + 1 < nb else n
-            fastest = fabs(rate[starts[b]])
-            for i in range(starts[b] + 1, stop):
-                r = fabs(rate[i])
-                if r > fastest:
-                    fastest = r
-            if not (fastest >= 1e-300):  # np.maximum(..., 1e-300)
-                fastest = 1e-300
-            x = dv_max / (dt * fastest)
-            k = 0
-            while k < nl and levels[k] <= x:  # np.searchsorted(levels, x, side="right")
-                k += 1
-            cap[b] = levels[k - 1 if k > 0 else 0]
-            if b == 0 or cap[b] < least:
-                least = cap[b]
+        least = _block_caps(rate, starts, levels, dv_max, dt, cap)
     return least
 
 
-def schedule_blocks(long end, bint flush, long[::1] level, const long[::1] pend, const long[::1] cap,
+cdef Py_ssize_t _schedule(long end, bint flush, long[::1] level, long[::1] pend, const long[::1] cap,
+                          const long[::1] levels, const int[::1] seg_start, const int[::1] seg_end, double step_unit,
+                          int[::1] s_out, int[::1] e_out, double[::1] t0_out, double[::1] h_out, long[::1] idx_out,
+                          bint mark, Py_ssize_t *n_due) noexcept nogil:
+    """schedule_blocks without its checks; with ``mark``, each written block's pending start becomes ``end``."""
+    cdef Py_ssize_t nb = level.shape[0], b, m = 0
+    cdef long g
+    n_due[0] = 0
+    for b in range(nb):
+        if not (flush or end % level[b] == 0 or end - pend[b] > cap[b]):
+            continue
+        n_due[0] += 1
+        if pend[b] < end:
+            s_out[m] = seg_start[b]
+            e_out[m] = seg_end[b]
+            t0_out[m] = <double>pend[b] * step_unit
+            h_out[m] = <double>(end - pend[b]) * step_unit
+            idx_out[m] = b
+            m += 1
+            if mark:
+                pend[b] = end
+        if cap[b] > 1:
+            g = _grow(level[b], end, levels)
+            level[b] = g if g < cap[b] else cap[b]
+        else:
+            level[b] = 1
+    return m
+
+
+def schedule_blocks(long end, bint flush, long[::1] level, long[::1] pend, const long[::1] cap,
                     const long[::1] levels, const int[::1] seg_start, const int[::1] seg_end, double step_unit,
                     int[::1] s_out, int[::1] e_out, double[::1] t0_out, double[::1] h_out, long[::1] idx_out):
     """One tick of the adaptive run's block schedule.  A block is due if ``flush``, if its step ends at ``end``
@@ -238,27 +281,90 @@ def schedule_blocks(long end, bint flush, long[::1] level, const long[::1] pend,
     (pend < end) are written to the out arrays: cells [s_out, e_out), from t0_out = pend step_unit over h_out =
     (end - pend) step_unit, and their block index.  Every due block's level becomes min(grow(level, end), cap), or
     1 where its cap is 1.  Returns (due blocks, segments written)."""
-    cdef Py_ssize_t nb = level.shape[0], b, m = 0, n_due = 0
-    cdef long g
+    cdef Py_ssize_t nb = level.shape[0], m, n_due
     if not (pend.shape[0] == nb and cap.shape[0] == nb and seg_start.shape[0] == nb and seg_end.shape[0] == nb
             and s_out.shape[0] >= nb and e_out.shape[0] >= nb and t0_out.shape[0] >= nb and h_out.shape[0] >= nb
             and idx_out.shape[0] >= nb and levels.shape[0] > 0):
         raise ValueError(f"schedule_blocks: arrays must have {nb} blocks and levels must not be empty")
     with nogil:
-        for b in range(nb):
-            if not (flush or end % level[b] == 0 or end - pend[b] > cap[b]):
-                continue
-            n_due += 1
-            if pend[b] < end:
-                s_out[m] = seg_start[b]
-                e_out[m] = seg_end[b]
-                t0_out[m] = <double>pend[b] * step_unit
-                h_out[m] = <double>(end - pend[b]) * step_unit
-                idx_out[m] = b
-                m += 1
-            if cap[b] > 1:
-                g = _grow(level[b], end, levels)
-                level[b] = g if g < cap[b] else cap[b]
-            else:
-                level[b] = 1
+        m = _schedule(end, flush, level, pend, cap, levels, seg_start, seg_end, step_unit, s_out, e_out,
+                      t0_out, h_out, idx_out, False, &n_due)
     return n_due, m
+
+
+cdef class BlockSchedule:
+    """schedule_blocks, block_caps and grow_level over one adaptive run's arrays, bound once (Fibre.run calls
+    these every step; with their arrays passed each time, the calls cost more than their work).  ``level``,
+    ``pend`` and ``cap`` are the run's own arrays, read and written in place; the segments due at a tick are in
+    ``s_out``, ``e_out``, ``t0_out``, ``h_out`` (their first m entries).  ``done`` and ``deferred`` count the
+    block reactions done and put off."""
+    cdef long[::1] level, pend, cap, levels, starts, idx_out
+    cdef int[::1] seg_start, seg_end, s_out_v, e_out_v
+    cdef double[::1] t0_out_v, h_out_v, both
+    cdef double step_unit, dv_max, dt
+    cdef long stim_block, stim_level, longest
+    cdef Py_ssize_t n
+    cdef readonly object s_out, e_out, t0_out, h_out
+    cdef public long done, deferred
+
+    def __init__(self, long[::1] level, long[::1] pend, long[::1] cap, const long[::1] levels,
+                 const int[::1] seg_start, const int[::1] seg_end, Py_ssize_t n, double step_unit, double dv_max,
+                 double dt, long stim_block, long stim_level):
+        cdef Py_ssize_t nb = level.shape[0], b
+        if not (pend.shape[0] == nb and cap.shape[0] == nb and seg_start.shape[0] == nb and seg_end.shape[0] == nb
+                and levels.shape[0] > 0 and 0 <= stim_block < nb):
+            raise ValueError(f"BlockSchedule: arrays must have {nb} blocks and levels must not be empty")
+        self.level, self.pend, self.cap = level, pend, cap
+        self.levels = np.array(levels, dtype=np.int64)
+        self.seg_start = np.array(seg_start, dtype=np.intc)
+        self.seg_end = np.array(seg_end, dtype=np.intc)
+        self.starts = np.array(seg_start, dtype=np.int64)
+        _check_blocks(n, self.starts, levels.shape[0], nb)
+        for b in range(nb):
+            if seg_end[b] != (seg_start[b + 1] if b + 1 < nb else n):
+                raise ValueError(f"BlockSchedule: block {b} does not end where the next starts")
+        self.s_out, self.e_out = np.empty(nb, np.intc), np.empty(nb, np.intc)
+        self.t0_out, self.h_out = np.empty(nb), np.empty(nb)
+        self.s_out_v, self.e_out_v, self.t0_out_v, self.h_out_v = self.s_out, self.e_out, self.t0_out, self.h_out
+        self.idx_out = np.empty(nb, np.int64)
+        self.both = np.empty(n)
+        self.n, self.step_unit, self.dv_max, self.dt = n, step_unit, dv_max, dt
+        self.stim_block, self.stim_level, self.longest = stim_block, stim_level, self.levels[levels.shape[0] - 1]
+        self.done = self.deferred = 0
+
+    def plan(self, long end, bint flush):
+        """schedule_blocks at tick ``end``; the written blocks' pending starts become ``end`` (their reactions are
+        to be done now: a failed one ends the run).  Returns the number of segments written."""
+        cdef Py_ssize_t m, n_due
+        with nogil:
+            m = _schedule(end, flush, self.level, self.pend, self.cap, self.levels, self.seg_start, self.seg_end,
+                          self.step_unit, self.s_out_v, self.e_out_v, self.t0_out_v, self.h_out_v, self.idx_out, True,
+                          &n_due)
+        self.done += m
+        self.deferred += self.level.shape[0] - n_due
+        return m
+
+    def caps(self, const double[::1] rate, a_term, long mult, long end):
+        """The caps after a step of ``mult`` ending at tick ``end``: from V's ``rate`` (block_caps), then, with
+        ``a_term`` (not None), from max(|rate|, a_term) per node; the stimulated block's at most ``stim_level``.
+        Returns the next diffusion step: grow_level(mult, end) if every block's V allows the longest step, else
+        1, and at most ``stim_level``."""
+        cdef const double[::1] a
+        cdef Py_ssize_t i
+        cdef long least, grown
+        if rate.shape[0] != self.n:
+            raise ValueError(f"BlockSchedule.caps: rate must have {self.n} nodes")
+        with nogil:
+            least = _block_caps(rate, self.starts, self.levels, self.dv_max, self.dt, self.cap)
+            grown = _grow(mult, end, self.levels) if least >= self.longest else 1
+        if a_term is not None:
+            a = a_term
+            if a.shape[0] != self.n:
+                raise ValueError(f"BlockSchedule.caps: a_term must have {self.n} nodes")
+            with nogil:
+                for i in range(self.n):  # np.maximum(np.abs(rate), a_term)
+                    self.both[i] = fabs(rate[i]) if fabs(rate[i]) >= a[i] else a[i]
+                _block_caps(self.both, self.starts, self.levels, self.dv_max, self.dt, self.cap)
+        if self.cap[self.stim_block] > self.stim_level:
+            self.cap[self.stim_block] = self.stim_level
+        return grown if grown < self.stim_level else self.stim_level

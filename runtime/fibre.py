@@ -705,11 +705,10 @@ class Fibre:
 
             compiled_schedule = self._linalg is not None  # the schedule below in C, the NumPy code the reference
             if compiled_schedule:
-                from ._fibre_step import block_caps, grow_level, schedule_blocks
+                from ._fibre_step import BlockSchedule
 
-                nb = len(bounds)
-                s_out, e_out = np.empty(nb, np.intc), np.empty(nb, np.intc)
-                t0_out, h_out, idx_out = np.empty(nb), np.empty(nb), np.empty(nb, np.int64)
+                sched = BlockSchedule(level, pend, cap, level_arr, seg_start, seg_end, n, dt / ft, dv_max, dt,
+                                      stim_block, stim_level)
 
             def react_blocks(due, to):
                 """The reactions of the blocks ``due`` (indices) from their pending starts to tick ``to``, one call.
@@ -793,10 +792,11 @@ class Fibre:
             n_long += mult > 1
             sync = (end % every == 0 or end % every_murf == 0 or end == n_steps or bool(probes))
             c0 = clock()
+            on_mid = stim_on(t + 0.5 * h)  # the pulse is on during this step
             if adaptive:
                 # a block reacts now if it is excited, if its wait is over or at a recording time; else its
                 # reaction waits (the diffusion steps go on, of dt or longer)
-                U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
+                U[self.iu, self.stim_node] = I_s if on_mid else 0.0
                 # at dt from ``lead`` before the pulse to dt after it: the whole window, so that no pending
                 # (delayed) reaction of the block spans the pulse's start and integrates the stimulus from
                 # before it (with a window [t_k - lead, t_k - lead + stimulus_duration) ∪ pulse, a lead
@@ -805,23 +805,19 @@ class Fibre:
                     cap[stim_block] = level[stim_block] = 1
                 flush = end % every_murf == 0 or end == n_steps
                 if compiled_schedule:  # the same decisions as the NumPy lines below, in one call
-                    n_due, m = schedule_blocks(end, flush, level, pend, cap, level_arr, seg_start, seg_end, dt / ft,
-                                               s_out, e_out, t0_out, h_out, idx_out)
-                    lazy[1] += len(bounds) - n_due
+                    m = sched.plan(end, flush)
                     if m:
-                        fail = stepper.advance_segments(s_out[:m], e_out[:m], t0_out[:m], h_out[:m], Y, P, U,
-                                                        nsub=self.reaction_substeps)
+                        fail = stepper.advance_segments(sched.s_out, sched.e_out, sched.t0_out, sched.h_out, Y, P,
+                                                        U, self.reaction_substeps, m)
                         if fail is not None:
                             raise self._node_failure(fail[0], fail[1], Y, P, U, "try a smaller dt or dt_max")
-                        pend[idx_out[:m]] = end
-                        lazy[0] += m
                 else:
                     due = due_blocks(end, flush, level, pend, cap)
                     lazy[1] += len(bounds) - len(due)
                     react_blocks(due, end)
                     level[due] = next_levels(level[due], cap[due], end, level_arr)
             elif not strang:
-                U[self.iu, self.stim_node] = I_s if stim_on(t + 0.5 * h) else 0.0
+                U[self.iu, self.stim_node] = I_s if on_mid else 0.0
                 self._react(stepper, t / ft, h / ft, Y, P, U)
             elif not half_done:
                 U[self.iu, self.stim_node] = I_s if stim_on(t + 0.25 * dt) else 0.0
@@ -831,7 +827,7 @@ class Fibre:
             smooth = self.theta < 1.0 and any(stim_on(t + f * dt) for f in (0.5, -0.5, -1.5, -2.5))
             # the sample for activation times: after the diffusion (Godunov: the end of the step;
             # Strang: half a reaction step short of it, i.e. at about t + dt/2 for the reaction)
-            src = pulse_rate if to_diffusion and stim_on(t + 0.5 * h) else 0.0
+            src = pulse_rate if to_diffusion and on_mid else 0.0
             if linalg is not None:  # both solves in one call (their time is the diffusion's)
                 th_s, dt_s, A_s = self._diffusion_matrix(smooth, mult)
                 linalg.diffuse(Y[self.iv], fV, phi, A_s.df, A_s.ef, th_s, dt_s, lagged, Vd, self.stim_node, src)
@@ -880,27 +876,23 @@ class Fibre:
             if adaptive:
                 # each block's longest step from its fastest node; the diffusion's: longer than dt only while every
                 # block could take the longest step, and at most the stimulated block's
-                if compiled_schedule:  # block_caps_reference and grow_step, in C
-                    least = block_caps(rate, starts, level_arr, dv_max, dt, cap)
-                    grown = grow_level(mult, end, level_arr) if least >= max_mult else 1
+                if use_da and end % every_murf == 0:  # every block has just reacted: the recorded states' rates
+                    A_now = Y[murf_idx]
+                    np.maximum(a_scale, np.abs(A_now).max(axis=1), out=a_scale)
+                    a_term = (np.abs(A_now - A_last) / a_scale[:, None]).max(axis=0) * (
+                        dv_max / (da_max * (end - a_tick) * dt))
+                    A_last, a_tick = A_now, end
+                if compiled_schedule:  # the NumPy lines below, in one call
+                    mult = sched.caps(rate, a_term if use_da else None, mult, end)
                 else:
                     cap = block_caps_reference(rate, starts, level_arr, dv_max, dt)
                     grown = int(grow_step(mult, end, level_arr)) if cap.min() >= max_mult else 1
-                if use_da:  # the reaction steps also from the recorded states' rates (the diffusion's from V's)
-                    if end % every_murf == 0:  # every block has just reacted
-                        A_now = Y[murf_idx]
-                        np.maximum(a_scale, np.abs(A_now).max(axis=1), out=a_scale)
-                        a_term = (np.abs(A_now - A_last) / a_scale[:, None]).max(axis=0) * (
-                            dv_max / (da_max * (end - a_tick) * dt))
-                        A_last, a_tick = A_now, end
-                    np.maximum(np.abs(rate, out=both), a_term, out=both)
-                    if compiled_schedule:
-                        block_caps(both, starts, level_arr, dv_max, dt, cap)
-                    else:
+                    if use_da:  # the reaction steps also from the recorded states' rates (the diffusion's from V's)
+                        np.maximum(np.abs(rate, out=both), a_term, out=both)
                         cap = block_caps_reference(both, starts, level_arr, dv_max, dt)
-                if cap[stim_block] > stim_level:
-                    cap[stim_block] = stim_level
-                mult = min(grown, stim_level)
+                    if cap[stim_block] > stim_level:
+                        cap[stim_block] = stim_level
+                    mult = min(grown, stim_level)
             tick = end
             step += 1
             end_step = end
@@ -945,7 +937,8 @@ class Fibre:
         stats["steps"] = step
         stats["long_steps"] = n_long
         if adaptive:
-            stats["block_reactions"], stats["block_reactions_deferred"] = lazy
+            stats["block_reactions"], stats["block_reactions_deferred"] = (
+                (sched.done, sched.deferred) if compiled_schedule else lazy)
         if stepper is not None:
             stats.update({f"reaction_{key}": v for key, v in stepper.stats.items()})
         settings = {"dt": dt, "splitting": self.splitting, "theta": self.theta, "coupling": self.coupling,

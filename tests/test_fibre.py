@@ -229,6 +229,15 @@ def test_segments_advance_as_separate_calls_and_keep_their_jacobians(ap_states):
             whole.advance_segments(np.array(bad, np.intc), np.array([64], np.intc), t0[:1], h[:1], Z, P, U)
     with pytest.raises(ValueError, match="one entry per segment"):
         whole.advance_segments(start, end[:2], t0, h, Z, P, U)
+    # count: the first segments of longer arrays, as the same call on those alone
+    first, firsts = Y.copy(), Y.copy()
+    again = [BatchStepper(mod, "sdirk2", block=16, rtol=1e-6, atol=atol) for _ in range(2)]
+    assert again[0].advance_segments(start, end, t0, h, first, P, U, 1, 2) is None
+    assert again[1].advance_segments(start[:2], end[:2], t0[:2], h[:2], firsts, P, U) is None
+    assert np.array_equal(first, firsts) and not np.array_equal(first[:, :48], Y[:, :48])
+    assert np.array_equal(first[:, 48:], Y[:, 48:]) and again[0].stats == again[1].stats
+    with pytest.raises(ValueError, match="count 4"):
+        whole.advance_segments(start, end, t0, h, Z, P, U, 1, 4)
     with pytest.raises(ValueError, match="implicit"):
         BatchStepper(mod, "heun").advance_segments(start, end, t0, h, Z, P, U)
 
@@ -587,6 +596,10 @@ def test_the_compiled_diffusion_and_bookkeeping_give_the_numpy_results_to_the_bi
     for name in a.murf:
         assert np.array_equal(a.murf[name], b.murf[name]), name
     assert np.isfinite(a.activation_time).all()
+    for name in ("steps", "long_steps", "block_reactions", "block_reactions_deferred", "reaction_rhs_cells"):
+        assert a.stats.get(name) == b.stats.get(name), name
+    if adaptive:
+        assert a.stats["long_steps"] > 0 and a.stats["block_reactions_deferred"] > 0
 
 
 def test_the_compiled_step_reports_a_non_finite_v_and_checks_its_arrays():
@@ -612,7 +625,7 @@ def test_the_compiled_block_schedule_makes_the_numpy_decisions():
     """block_caps, grow_level and schedule_blocks (the adaptive run's per-tick schedule in C) against the NumPy
     expressions they replace, on random rates, levels, waits and ticks (edge cases: zero rates, waits beyond
     the cap, ticks that no level divides)."""
-    from myoforge.runtime._fibre_step import block_caps, grow_level, schedule_blocks
+    from myoforge.runtime._fibre_step import BlockSchedule, block_caps, grow_level, schedule_blocks
     from myoforge.runtime.fibre import block_caps_reference, due_blocks, grow_step, next_levels
 
     rng = np.random.default_rng(7)
@@ -622,6 +635,7 @@ def test_the_compiled_block_schedule_makes_the_numpy_decisions():
     starts = np.array([0, 16, 48, 80, 112, 144, 176], np.int64)
     ends = np.append(starts[1:], n).astype(np.intc)
     nb = len(starts)
+    stim, stim_level = 3, 5
     for trial in range(300):
         rate = rng.standard_normal(n) * 10.0 ** rng.uniform(-3, 3)
         rate[rng.random(n) < 0.2] = 0.0
@@ -640,6 +654,7 @@ def test_the_compiled_block_schedule_makes_the_numpy_decisions():
         out = [np.full(nb, -1, np.intc), np.full(nb, -1, np.intc), np.full(nb, np.nan), np.full(nb, np.nan),
                np.full(nb, -1, np.int64)]
         level_c = level.copy()
+        level_before = level.copy()
         n_due, m = schedule_blocks(end, flush, level_c, pend, cap, levels, starts.astype(np.intc), ends, 0.01,
                                    *out)
         due = due_blocks(end, flush, level, pend, cap)
@@ -650,6 +665,28 @@ def test_the_compiled_block_schedule_makes_the_numpy_decisions():
         assert np.array_equal(out[2][:m], pend[go] * 0.01) and np.array_equal(out[3][:m], (end - pend[go]) * 0.01)
         level[due] = next_levels(level[due], cap[due], end, levels)
         assert np.array_equal(level_c, level)
+        # BlockSchedule: the same with its arrays bound once, the written blocks' pending starts moved to end
+        pend_b, cap_b = pend.copy(), cap.copy()
+        sched = BlockSchedule(level_before, pend_b, cap_b, levels, starts.astype(np.intc), ends, n, 0.01, dv_max, dt,
+                              stim, stim_level)
+        m_b = sched.plan(end, flush)
+        assert m_b == m and np.array_equal(level_before, level)
+        assert np.array_equal(sched.s_out[:m], starts[go]) and np.array_equal(sched.h_out[:m], out[3][:m])
+        want_pend = pend.copy()
+        want_pend[go] = end
+        assert np.array_equal(pend_b, want_pend)
+        assert sched.done == m and sched.deferred == nb - n_due
+        # caps: V's bound (the diffusion's next step from it), then V's and the recorded states' together, the
+        # stimulated block's at most stim_level
+        a_term = np.abs(rng.standard_normal(n)) * 10.0 ** rng.uniform(-3, 3)
+        for extra in (None, a_term):
+            mult = sched.caps(rate, extra, m_now, end)
+            want_cap = block_caps_reference(rate if extra is None else np.maximum(np.abs(rate), extra), starts,
+                                            levels, dv_max, dt)
+            want_cap[stim] = min(want_cap[stim], stim_level)
+            grown = grow_step(m_now, end, levels) if block_caps_reference(rate, starts, levels, dv_max, dt).min() \
+                >= levels[-1] else 1
+            assert np.array_equal(cap_b, want_cap) and mult == min(grown, stim_level)
     with pytest.raises(ValueError, match="one entry per block"):
         block_caps(np.zeros(n), starts, levels, dv_max, dt, np.zeros(3, np.int64))
     with pytest.raises(ValueError, match="block 0 starts at 0"):
