@@ -350,8 +350,9 @@ class FibreResult:
                             lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta, default=float)), **arrays))
 
 
-# -- the adaptive run's block schedule, in NumPy: the reference of _fibre_step's block_caps, grow_level and
-# schedule_blocks (Fibre.run uses these where the compiled step is not built; tests/test_fibre.py compares)
+# -- the adaptive run's block schedule, in NumPy: the reference of _fibre_step's BlockSchedule (and of the
+# block_caps, grow_level and schedule_blocks it is made of); Fibre.run uses these where the compiled step is not
+# built, and tests/test_fibre.py compares
 
 
 def grow_step(m, at, levels):
