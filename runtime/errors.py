@@ -63,3 +63,12 @@ class ModelRoleError(RuntimeErrorBase, ValueError):
             lines.append("  no variable of the model has units that convert for this role")
         lines += [f"  note: {n}" for n in notes]
         super().__init__("\n".join(lines))
+
+
+class DamagedFileError(RuntimeErrorBase, ValueError):
+    """A checkpoint or MURF-cache file cannot be read back as it was written.
+
+    Likely causes: the file was cut short (a full disk, a copy interrupted), changed on disk (its checksum
+    no longer matches), or is not a file myoforge wrote.  A damaged MURF-cache entry is run again; a damaged
+    checkpoint must be removed (run without ``--resume``, or delete it).
+    """

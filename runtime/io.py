@@ -48,3 +48,56 @@ def atomic_write(path, write, text: bool = False) -> Path:
             pass
         raise
     return path
+
+
+_CHECKSUM = "_sha256"
+
+
+def _digest(arrays: dict) -> str:
+    """SHA-256 over the arrays' names, dtypes, shapes and bytes, in name order."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def save_checked_npz(path, **arrays) -> Path:
+    """Write ``arrays`` to ``path`` (an ``.npz``) atomically, with a checksum :func:`load_checked_npz` verifies."""
+    import numpy as np
+
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    digest = np.array(_digest(arrays))
+    return atomic_write(path, lambda f: np.savez(f, **arrays, **{_CHECKSUM: digest}))
+
+
+def load_checked_npz(path, what: str = "file") -> dict:
+    """The arrays :func:`save_checked_npz` wrote, after checking them against their checksum.
+
+    Raises :class:`~myoforge.runtime.errors.DamagedFileError` naming ``path`` for a file that is cut short,
+    not an ``.npz``, holds objects, lacks its checksum or no longer matches it."""
+    import zipfile
+
+    import numpy as np
+
+    from .errors import DamagedFileError
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zipfile.LargeZipFile) as e:
+        # ValueError: object arrays (allow_pickle is off) or not an .npz; EOFError: an empty file
+        raise DamagedFileError(f"{path}: the {what} cannot be read ({type(e).__name__}: cut short, or not a "
+                               "file myoforge wrote)") from None
+    stored = arrays.pop(_CHECKSUM, None)
+    if stored is None:
+        raise DamagedFileError(f"{path}: the {what} has no checksum (not written by this version of myoforge)")
+    if str(stored) != _digest(arrays):
+        raise DamagedFileError(f"{path}: the {what}'s contents do not match its checksum (changed on disk)")
+    return arrays

@@ -61,3 +61,33 @@ def shorten_module(fresh_cache):
     """Shorten fast, regenerated from the CellML file (I_HH as input, C_m as parameter)."""
     return compiled(SHORTEN, inputs=["wal_environment/I_HH"], parameters=["wal_environment/C_m"],
                     outputs=["wal_environment/I_ionic_s"])
+
+
+_EXTRA_STATES = """
+<component name="extra_states">
+  <variable name="time" units="millisecond" public_interface="in"/>
+  <variable name="z_1" units="dimensionless" initial_value="1"/>
+  <variable name="z_2" units="dimensionless" initial_value="0"/>
+  <variable name="k_z" units="per_millisecond" initial_value="0.01"/>
+  <math xmlns="http://www.w3.org/1998/Math/MathML">
+    <apply><eq/><apply><diff/><bvar><ci>time</ci></bvar><ci>z_1</ci></apply>
+      <apply><times/><apply><minus/><ci>k_z</ci></apply><ci>z_2</ci></apply></apply>
+    <apply><eq/><apply><diff/><bvar><ci>time</ci></bvar><ci>z_2</ci></apply>
+      <apply><times/><ci>k_z</ci><ci>z_1</ci></apply></apply>
+  </math>
+</component>
+<connection>
+  <map_components component_1="cell" component_2="extra_states"/>
+  <map_variables variable_1="time" variable_2="time"/>
+</connection>
+"""
+
+
+def shorten_with_two_more_states(folder) -> Path:
+    """The bundled fast Shorten file with a component of two more states (a harmonic oscillator of period
+    628 ms that nothing else reads): a model of the user's own with 58 states instead of 56."""
+    text = SHORTEN.read_text()
+    cut = text.rindex("<rdf:RDF")
+    path = Path(folder) / "shorten_58_states.cellml"
+    path.write_text(text[:cut] + _EXTRA_STATES + text[cut:])
+    return path

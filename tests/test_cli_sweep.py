@@ -253,3 +253,17 @@ def test_a_nan_is_traced_to_the_state_rate_and_intermediate_that_made_it(tmp_pat
     msg = str(info.value)
     assert "d(main/z)/dt" in msg and "intermediate main/s = nan" in msg, msg
     assert 0.99 < info.value.t < 1.6, info.value.t
+
+
+def test_ctrl_c_ends_a_command_with_one_line_and_status_130(tmp_path):
+    """SIGINT in the middle of a run: no traceback, one line, exit 130 (the shell's status for SIGINT)."""
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "myoforge", "simulate-cell", "shorten_fast", "--duration",
+                             "1000000", "--protocol", "pulses:150,0.5,10,0,100000", "--backend", "lsoda"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    time.sleep(4.0)  # the import and the start of the integration
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip() == "myoforge: interrupted" and "Traceback" not in err

@@ -2,6 +2,7 @@
 a closed-form fibre sum, interval independence, resume after a kill, and the run folder."""
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -278,7 +279,10 @@ def test_resume_after_a_kill_gives_the_same_trace_bit_for_bit(tmp_path):
     with np.load(ck) as z:
         done = json.loads(str(z["meta"]))["interval"]
     assert done < 4, "the run finished before it was killed: nothing was resumed"
+    stale = tmp_path / "killed" / ".checkpoint.npz.k1ll3d.part"  # as a kill during the write leaves it
+    stale.write_bytes(b"half a checkpoint")
     simulate_muscle(cfg, tmp_path / "killed", resume=True)
+    assert not stale.exists()
     assert (tmp_path / "killed" / "force.csv").read_text() == (tmp_path / "whole" / "force.csv").read_text()
 
 
@@ -500,3 +504,141 @@ def test_a_cellml_file_per_fibre_type_drives_the_muscle(tmp_path, fresh_cache):
                    '"membrane/V", stimulus = "membrane/i_stim" }\n')
     with pytest.raises(ModelRoleError, match="crossbridge_a1"):
         simulate_muscle(cfg, tmp_path / "c")
+
+
+# -- checkpoints and the MURF cache: other models, other muscles, damage -------------------------------
+
+def _constant_muscle(s, duration, states):
+    maxima = {"shorten_fast": {"A_1": 2.0, "A_2": 1.5}, "shorten_slow": {"A_1": 8.0, "A_2": 6.0}}
+    wm = WholeMuscle(s, FiringTrains(Recruitment(2), ConstantDrive(0.0)), t_phys=2.0, duration=duration,
+                     maxima=maxima, tol=1e-12)
+    wm.pool = _ConstantPool([0.9, 3.0], len(wm.pool.x))
+    wm.pool.states = states
+    return wm
+
+
+def _folder(path):
+    path.mkdir(exist_ok=True)
+    return path
+
+
+def test_a_checkpoint_keeps_murf_states_of_different_lengths(tmp_path):
+    """A fast model of 58 states beside a slow one of 56: the checkpoint holds each unit's state as it is
+    (it used to stack them into one array and fail)."""
+    s = _box_structure(tmp_path)
+    wm = _constant_muscle(s, 4.0, [np.arange(58.0), np.arange(56.0) + 0.5])
+    first = wm.run(checkpoint=_folder(tmp_path / "run"))
+    back = _constant_muscle(s, 4.0, [None, None])
+    again = back.run(checkpoint=tmp_path / "run", resume=True)
+    assert [len(x) for x in back.pool.states] == [58, 56]
+    assert np.array_equal(back.pool.states[0], np.arange(58.0)) and np.array_equal(back.pool.states[1],
+                                                                                   np.arange(56.0) + 0.5)
+    assert np.array_equal(first.force, again.force)
+
+
+def test_a_damaged_or_foreign_checkpoint_is_refused_naming_the_file(tmp_path):
+    from myoforge.runtime.errors import DamagedFileError
+
+    s = _box_structure(tmp_path)
+    _constant_muscle(s, 4.0, [np.zeros(3), np.zeros(3)]).run(checkpoint=_folder(tmp_path / "run"))
+    ck = tmp_path / "run" / "checkpoint.npz"
+    good = ck.read_bytes()
+    for damage in (good[: len(good) // 2], b"", good[:200] + bytes([good[200] ^ 0xFF]) + good[201:]):
+        ck.write_bytes(damage)
+        with pytest.raises(DamagedFileError, match="checkpoint.npz"):
+            _constant_muscle(s, 4.0, [None, None]).run(checkpoint=tmp_path / "run", resume=True)
+    # an entry whose values were changed and saved again as a plain .npz (no checksum)
+    ck.write_bytes(good)
+    with np.load(ck) as z:
+        arrays = {k: z[k] for k in z.files if k != "_sha256"}
+    arrays["u"] = arrays["u"] + 1.0
+    np.savez(ck, **arrays)
+    with pytest.raises(DamagedFileError, match="no checksum"):
+        _constant_muscle(s, 4.0, [None, None]).run(checkpoint=tmp_path / "run", resume=True)
+    # a checkpoint of a longer run (it claims more intervals than this run has)
+    _constant_muscle(s, 8.0, [np.zeros(3), np.zeros(3)]).run(checkpoint=_folder(tmp_path / "long"))
+    with pytest.raises(ValueError, match="duration: 8.0 in the checkpoint, 4.0 now"):
+        _constant_muscle(s, 4.0, [None, None]).run(checkpoint=tmp_path / "long", resume=True)
+
+
+def test_resume_refuses_the_checkpoint_of_another_muscle_naming_the_key(tmp_path):
+    """A checkpoint made with another [motor_units] seed or [fibres] gp_spacing_mm is another muscle."""
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    cfg = _tiny(tmp_path, "first", duration=10.0)
+    simulate_muscle(cfg, tmp_path / "run")
+    for table, line in (("[motor_units]", "seed = 7"), ("[fibres]", "gp_spacing_mm = 5.0")):
+        other = tmp_path / "other.toml"
+        other.write_text(cfg.read_text().replace(table, f"{table}\n{line}"))
+        key = line.split(" ")[0]
+        with pytest.raises(ValueError, match=rf"structure\.\w+\.{key}: .* in the checkpoint"):
+            simulate_muscle(other, tmp_path / "run", resume=True)
+
+
+def test_a_damaged_murf_cache_entry_runs_again_and_a_read_only_cache_is_skipped(tmp_path):
+    from myoforge.runtime.muscle.simulation import MurfCache
+
+    cache = MurfCache(tmp_path / "cache")
+    entry = (np.ones((2, 3)), np.full((2, 3), 2.0), np.arange(5.0), 1.0)
+    cache.put("ab" + "0" * 62, entry)
+    path = cache._path("ab" + "0" * 62)
+    a1, a2, state, _ = cache.get("ab" + "0" * 62)
+    assert np.array_equal(a1, entry[0]) and np.array_equal(state, entry[2])
+    good = path.read_bytes()
+    for damage in (good[:40], b""):
+        path.write_bytes(damage)
+        assert cache.get("ab" + "0" * 62) is None
+    with np.load(io.BytesIO(good)) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["A1"] = arrays["A1"] * 10  # wrong values under the old checksum
+    np.savez(path, **arrays)
+    assert cache.get("ab" + "0" * 62) is None
+    # a cache that cannot be written (a file where its folder should be: mode bits do not stop root)
+    blocked = tmp_path / "blocked"
+    blocked.write_text("not a folder")
+    with pytest.warns(UserWarning, match="without the MURF cache"):
+        c = MurfCache(blocked / "murfs")
+    c.put("cd" + "0" * 62, entry)
+    assert c.get("cd" + "0" * 62) is None
+
+
+def test_a_fast_model_with_more_states_than_the_slow_one_runs_resumes_and_caches(tmp_path, fresh_cache):
+    """docs/own_model.md section 5: a 58-state fast model of the user's own beside the bundled slow model
+    (56 states), with the checkpoint, the MURF cache and a resume."""
+    from conftest import SHORTEN_ROLES, shorten_with_two_more_states
+
+    from myoforge.runtime.muscle.run import simulate_muscle
+
+    model = shorten_with_two_more_states(tmp_path)
+    roles = "fast_roles = { " + ", ".join(f'{r} = "{n}"' for r, n in SHORTEN_ROLES.items()) + " }"
+    cfg = _tiny(tmp_path, "mixed", duration=20.0)
+    text = cfg.read_text().replace("count = 3", "count = 3\nslow_percent = 40.0")
+    cfg.write_text(text + f'fast_model = "{model}"\n{roles}\n')
+    a, _ = simulate_muscle(cfg, tmp_path / "a", murf_cache=tmp_path / "murfs")
+    assert 0 < a.slow.sum() < len(a.slow)
+    with np.load(tmp_path / "a" / "checkpoint.npz") as z:
+        sizes = {z[k].size for k in z.files if k.startswith("murf_state_")}
+    assert sizes == {33 * 58, 33 * 56}  # 33 nodes of 4 mm at 0.125 mm
+    b, _ = simulate_muscle(cfg, tmp_path / "b", murf_cache=tmp_path / "murfs")
+    assert b.timings["murf_intervals"]["from_cache"] > 0 and b.timings["murf_intervals"]["run"] == 0
+    assert np.array_equal(a.force, b.force)
+    c, _ = simulate_muscle(cfg, tmp_path / "a", resume=True)
+    assert np.array_equal(a.force, c.force)
+
+
+def test_murf_options_are_checked_once_and_reach_their_consumer():
+    """stimulus_duration is the tissue's (FibreParameters), not a Fibre argument: it used to be passed to
+    Fibre(**options) and raise a TypeError; an unknown option is refused when the settings are made."""
+    from myoforge.runtime.muscle.simulation import MurfPool, _advance_murf
+
+    with pytest.raises(ValueError, match="'stimulus_length' unknown.*stimulus_duration"):
+        MurfSettings(length=4.0, dx=0.125, options={"stimulus_length": 0.2})
+    runs = {}
+    for width in (0.1, 0.5):
+        settings = MurfSettings(length=4.0, dx=0.125, options={"stimulus_duration": width,
+                                                               "stimulus_step": "diffusion"})
+        assert settings.tissue().stimulus_duration == width and "stimulus_duration" not in settings.fibre_options()
+        runs[width] = _advance_murf(("shorten_fast", settings, None, np.array([0.0]), 3.0))
+        pool = MurfPool(np.array([False]), settings)
+        pool.advance(0.0, 2.0, [np.array([0.0])])  # the pool reads the same width
+    assert not np.array_equal(runs[0.1][0], runs[0.5][0])  # a longer pulse: another fibre

@@ -220,6 +220,26 @@ class MuscleConfig:
             setattr(cfg, kind, dict(w))
         return cfg
 
+    def describe(self) -> dict:
+        """The resolved structure settings as JSON-able tables ([mesh], [fibres], [motor_units], compartments),
+        defaults filled in; a mesh file by its contents' SHA-256 as well as its path."""
+        import hashlib
+
+        mesh = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.mesh.items()}
+        if "file" in mesh:
+            try:
+                mesh["file_sha256"] = hashlib.sha256(Path(mesh["file"]).read_bytes()).hexdigest()
+            except OSError:
+                pass
+            mesh["file"] = str(mesh["file"])
+        units = {f.name: getattr(self, f.name) for f in fields(self)
+                 if f.name in ("count", "ratio", "slow_percent", "territory_density", "seed", "method",
+                               "slow_weighting", "fast_weighting")}
+        return {"mesh": mesh, "compartments": list(self.compartments),
+                "fibres": {"diameter_um": self.diameter_um, "gp_spacing_mm": self.gp_spacing_mm,
+                           "tolerance": self.tolerance, "seeding": self.seeding},
+                "motor_units": units}
+
     # -- building ------------------------------------------------------------------------------
 
     def _err(self, where, msg):

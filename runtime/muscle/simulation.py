@@ -108,6 +108,16 @@ def activation_maxima(model) -> dict:
 
 # -- MURFs, continued interval by interval -------------------------------------------------------------
 
+_TISSUE = ("Am", "sigma_i", "sigma_e", "stimulus_current", "stimulus_duration")  # FibreParameters' own
+
+
+def _fibre_options() -> set:
+    """The keyword arguments of :class:`Fibre` a MURF may be given (the rest the MURF sets itself)."""
+    import inspect
+
+    return set(inspect.signature(Fibre.__init__).parameters) - {"self", "kernel", "params", "dt", "roles"}
+
+
 @dataclass
 class MurfSettings:
     """The representative fibres: length and grid (thesis 4.1: 32 mm, 0.0625 mm, dt 0.01 ms), models, scheme."""
@@ -120,8 +130,27 @@ class MurfSettings:
     options: dict = field(default_factory=dict)  # more Fibre options (splitting, theta, coupling, reaction)
     adaptive: bool = False  # multirate steps at rest (Fibre.run(adaptive=True)); off: the thesis' fixed dt
 
+    def __post_init__(self):
+        known = set(_TISSUE) | _fibre_options()
+        unknown = sorted(k for k in self.options if k not in known)
+        if unknown:
+            raise ValueError(f"MURF option(s) {', '.join(map(repr, unknown))} unknown: a MURF takes the tissue's "
+                             f"{', '.join(_TISSUE)} and the Fibre options {', '.join(sorted(_fibre_options()))}")
+
     def model(self, slow: bool) -> str:
         return self.slow_model if slow else self.fast_model
+
+    def tissue(self) -> FibreParameters:
+        """The MURF's grid and tissue, stimulated at the centre (the neuromuscular junction)."""
+        return FibreParameters(length=self.length, dx=self.dx, stimulus_node="centre",
+                               **{k: v for k, v in self.options.items() if k in _TISSUE})
+
+    def fibre_options(self) -> dict:
+        return {k: v for k, v in self.options.items() if k not in _TISSUE}
+
+    @property
+    def stimulus_duration(self) -> float:
+        return self.tissue().stimulus_duration
 
     def node_positions(self) -> np.ndarray:
         return np.linspace(0.0, self.length, FibreParameters(length=self.length, dx=self.dx).n_nodes())
@@ -131,8 +160,7 @@ def _advance_murf(job):
     """One MURF over one interval: (A_1 (ms, nodes), A_2, final state, CPU s).  Runs in a worker process."""
     model, settings, y0, firing, duration = job
     cpu0 = time.process_time()
-    fibre = Fibre(model, FibreParameters(length=settings.length, dx=settings.dx, stimulus_node="centre"),
-                  dt=settings.dt, **settings.options)
+    fibre = Fibre(model, settings.tissue(), dt=settings.dt, **settings.fibre_options())
     r = fibre.run(duration, firing_times=firing, dt_record=duration, dt_murf=1.0, y0=y0, adaptive=settings.adaptive)
     a1, a2 = (r.murf[n][1:] for n in fibre.roles.recorded[:2])
     return a1, a2, r.y_final, time.process_time() - cpu0
@@ -177,6 +205,21 @@ def murf_key(previous: str, t0: float, t1: float, spikes) -> str:
     return h.hexdigest()
 
 
+def _first_difference(a, b, where: str = ""):
+    """The first key path (``murf.options.dt``) at which two JSON-like settings differ, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            if k not in a or k not in b:
+                return f"{where}{k}: only in the {'checkpoint' if k in a else 'configuration'}"
+            d = _first_difference(a[k], b[k], f"{where}{k}.")
+            if d is not None:
+                return d
+        return None
+    if a != b:
+        return f"{where.rstrip('.')}: {a!r} in the checkpoint, {b!r} now"
+    return None
+
+
 class MurfCache:
     """MURF intervals on disk by :func:`murf_key`: A_1, A_2 (ms, nodes) and the final state.
 
@@ -187,28 +230,50 @@ class MurfCache:
 
     def __init__(self, folder):
         self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
+        self.usable = True
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            self._give_up(e)
+
+    def _give_up(self, error: OSError):
+        """A cache that cannot be written (read-only, full): warn once and run on without it."""
+        import warnings
+
+        if self.usable:
+            self.usable = False
+            warnings.warn(f"--murf-cache {self.folder}: cannot be written ({error.strerror or error}); "
+                          "the run goes on without the MURF cache", stacklevel=3)
 
     def _path(self, key: str) -> Path:
         return self.folder / key[:2] / f"{key}.npz"
 
     def get(self, key: str):
+        """The entry under ``key``, or None when there is none or it is damaged (then the MURF runs again)."""
+        from ..errors import DamagedFileError
+        from ..io import load_checked_npz
+
         path = self._path(key)
-        if not path.exists():
+        if not self.usable or not path.is_file():
             return None
         try:
-            with np.load(path, allow_pickle=False) as z:
-                return z["A1"].copy(), z["A2"].copy(), z["state"].copy(), 0.0
-        except (OSError, ValueError, KeyError):
+            z = load_checked_npz(path, "MURF-cache entry")
+            return z["A1"], z["A2"], z["state"], 0.0
+        except (DamagedFileError, KeyError):
             return None
 
     def put(self, key: str, result):
-        from ..io import atomic_write
+        from ..io import save_checked_npz
 
+        if not self.usable:
+            return
         path = self._path(key)
-        path.parent.mkdir(exist_ok=True)
         a1, a2, state = result[:3]
-        atomic_write(path, lambda f: np.savez(f, A1=a1, A2=a2, state=state))
+        try:
+            path.parent.mkdir(exist_ok=True)
+            save_checked_npz(path, A1=a1, A2=a2, state=state)
+        except OSError as e:
+            self._give_up(e)
 
 
 class MurfPool:
@@ -243,7 +308,7 @@ class MurfPool:
         from ..errors import IntegrationError
 
         duration = t1 - t0
-        width = self.settings.options.get("stimulus_duration", FibreParameters().stimulus_duration)
+        width = self.settings.stimulus_duration
         if self.keys is None:
             self.keys = self._origin_keys()
         keys, first, jobs, owners = [], {}, [], []
@@ -328,7 +393,7 @@ class MpiMurfPool(MurfPool):
 
     def advance(self, t0, t1, spikes, progress=None):
         duration = t1 - t0
-        width = self.settings.options.get("stimulus_duration", FibreParameters().stimulus_duration)
+        width = self.settings.stimulus_duration
         local = {}
         for u in self.mine:
             rel = np.asarray(spikes[u], dtype=float) - t0
@@ -455,13 +520,13 @@ class WholeMuscle:
         return Path(folder) / "checkpoint.npz"
 
     def _save_checkpoint(self, folder, k, u, p, rows):
-        from ..io import atomic_write
+        from ..io import save_checked_npz
 
-        states = np.stack(self.pool.states)
+        # one array per unit: the fast and slow models may have different numbers of states
+        states = {f"murf_state_{i:05d}": s for i, s in enumerate(self.pool.states)}
         meta = json.dumps({"interval": k, "trains": self.trains.state(), "rows": rows,
                            "settings": self.settings(), "murf_keys": getattr(self.pool, "keys", None)})
-        atomic_write(self._checkpoint_path(folder),
-                     lambda f: np.savez(f, u=u, p=p, murf_states=states, meta=np.array(meta)))
+        save_checked_npz(self._checkpoint_path(folder), u=u, p=p, meta=np.array(meta), **states)
 
     def _branch_compatible(self, theirs: dict, t: float) -> bool:
         """Whether a checkpoint made at ``t`` by a run with ``theirs`` settings is this run's state at ``t``:
@@ -479,18 +544,33 @@ class WholeMuscle:
         return da == db
 
     def _load_checkpoint(self, folder, branch: bool = False):
+        from ..errors import DamagedFileError
+        from ..io import load_checked_npz
+
         path = self._checkpoint_path(folder)
-        with np.load(path, allow_pickle=False) as z:
+        z = load_checked_npz(path, "checkpoint")
+        try:
             meta = json.loads(str(z["meta"]))
-            if branch:
-                if not self._branch_compatible(meta["settings"], meta["interval"] * self.t_phys):
-                    raise ValueError(f"{path}: the run to branch from differs before its checkpoint "
-                                     f"(t = {meta['interval'] * self.t_phys:g} ms) in more than its drive's later rows")
-            elif meta["settings"] != json.loads(json.dumps(self.settings())):
-                raise ValueError(f"{path}: the checkpoint was made with other settings; remove it or run without "
-                                 "--resume")
-            u, p, states = z["u"].copy(), z["p"].copy(), z["murf_states"].copy()
-        self.pool.states = [states[i] for i in range(len(states))]
+            k, rows, u, p = int(meta["interval"]), meta["rows"], z["u"], z["p"]
+            states = [z[f"murf_state_{i:05d}"] for i in range(len(self.pool.slow))]
+        except (KeyError, TypeError, ValueError) as e:
+            raise DamagedFileError(f"{path}: the checkpoint lacks {e} (not a whole-muscle checkpoint of this "
+                                   "run)") from None
+        n_int = int(round(self.duration / self.t_phys))
+        if branch:
+            if not self._branch_compatible(meta["settings"], k * self.t_phys):
+                raise ValueError(f"{path}: the run to branch from differs before its checkpoint "
+                                 f"(t = {k * self.t_phys:g} ms) in more than its drive's later rows")
+        else:
+            differ = _first_difference(meta["settings"], json.loads(json.dumps(self.settings())))
+            if differ is not None:
+                raise ValueError(f"{path}: the checkpoint was made with other settings ({differ}); remove it or "
+                                 "run without --resume")
+        if not (0 <= k <= n_int) or len(rows) != round(k * self.t_phys) or u.shape != (self.mechanics.mesh.n_nodes, 3) \
+                or p.shape != (self.mechanics.mesh.n_pressure,):
+            raise DamagedFileError(f"{path}: the checkpoint is inconsistent (interval {k} of {n_int}, {len(rows)} "
+                                   f"force rows, displacement {u.shape}); remove it or run without --resume")
+        self.pool.states = states
         self.pool.keys = meta.get("murf_keys")
         if self.pool.keys is None and meta["interval"] > 0 and not isinstance(self.pool, MpiMurfPool):
             # a checkpoint without keys: the MURFs' histories are unknown, so none may be shared or cached
@@ -498,7 +578,7 @@ class WholeMuscle:
 
             self.pool.keys = [uuid.uuid4().hex for _ in states]
         self.trains.restore(meta["trains"])
-        return meta["interval"], u, p, meta["rows"]
+        return k, u, p, rows
 
     def _run_worker(self, n_int, resume):
         """An MPI rank other than 0: the same trains, its own MURFs, nothing else."""
@@ -523,7 +603,23 @@ class WholeMuscle:
                          "sigma_passive": mat.sigma_passive, "lambda_ofl": mat.lambda_ofl},
             "attachments": self.attachments,
             "mode": self.trains.mode, "seed": self.trains.seed, "drive": self.trains.drive.describe(),
-            "units": len(self.pool.slow), "tol": self.tol}
+            "units": len(self.pool.slow), "tol": self.tol, "structure": self._structure_settings()}
+
+    def _structure_settings(self) -> dict:
+        """What the structure was built from (its configuration tables) and a checksum of what was built
+        (mesh, fibres' grid points, the units' fibres and types), so that a checkpoint of another muscle is
+        refused on resume even where two configurations build different muscles from equal tables."""
+        import hashlib
+
+        s = self.structure
+        h = hashlib.sha256()
+        for a in (s.muscle.mesh.nodes, s.muscle.mesh.elements, s.fibres.x, s.fibres.offsets, s.units.fibre_unit,
+                  s.units.slow):
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+        config = s.config.describe() if hasattr(s.config, "describe") else {}
+        return {**json.loads(json.dumps(config, default=str)), "sha256": h.hexdigest()}
 
     def run(self, checkpoint: str | os.PathLike | None = None, resume: bool = False, progress: bool = False,
             keep_fields: bool = False, each_ms=None, branch_from=None) -> MuscleResult:
@@ -541,6 +637,9 @@ class WholeMuscle:
         rows, k0 = [], 0
         if self.rank != 0:
             return self._run_worker(n_int, resume)
+        if checkpoint is not None:  # what a killed checkpoint write left (atomic_write's temporary files)
+            for part in Path(checkpoint).glob(f".{self._checkpoint_path(checkpoint).name}.*.part"):
+                part.unlink(missing_ok=True)
         if resume:
             if checkpoint is None or not self._checkpoint_path(checkpoint).exists():
                 raise ValueError(f"--resume: no checkpoint in {checkpoint}")

@@ -642,6 +642,9 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     try:
         return args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C: one line, the shell's status for SIGINT
+        print("myoforge: interrupted", file=sys.stderr)
+        return 130
     except (CodegenError, ValueError, KeyError, OSError, *_runtime_errors()) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         print(f"myoforge: error: {msg}", file=sys.stderr)
