@@ -14,6 +14,9 @@ state's maximum magnitude, as the issue measured Myokit), for
 - SciPy LSODA (odeint) on libcellml's generated Python code, the slow baseline,
   also cut at the pulse edges.
 
+- SciPy odeint called directly on the same compiled kernels, the floor under
+  myoforge's LSODA (the ratio of the two is printed: the backend's own cost);
+
 and myoforge's own CVODE backend (if built), with the kernel's generated sparse
 LU (the default), the same with SUNDIALS' own serial vector operations in place
 of runtime/cvode_vector.c's (Debian's libsundials is built without
@@ -56,6 +59,37 @@ def run_myoforge(backend, rtol=RTOL, **options):
         cpu = time.process_time() - t0
         best = cpu if best is None else min(best, cpu)
     return best, error(r.states), r.stats
+
+
+def run_odeint_direct():
+    """SciPy odeint called directly on the same compiled kernels (rhs and dense Jacobian into preallocated
+    arrays, the 18 segments cut by hand): the floor under myoforge's LSODA backend, whose difference from it
+    is the backend's own per-evaluation cost (clipping the time into the segment, the inputs)."""
+    from myoforge.runtime import Kernel
+
+    k = Kernel("shorten_fast")
+    mod = k.module
+    n = k.n_states
+    p = k.parameters()
+    y0 = k.initial_state()
+    dydt, jac = np.empty(n), np.zeros((n, n))
+    t_out = REF["t"]
+    best, states = None, None
+    for _ in range(5):
+        y = y0.copy()
+        rows = [y]
+        t0 = time.process_time()
+        for a, b in zip(EDGES[:-1], EDGES[1:]):
+            u = np.array([150.0 if (a % 50.0) < 0.5 and a < 450.0 else 0.0])
+            ts = np.concatenate([[a], t_out[(t_out > a) & (t_out <= b)]])
+            sol = odeint(lambda t, yy: mod.rhs(t, yy, p, u, dydt), y, ts, tfirst=True,
+                         Dfun=lambda t, yy: mod.jacobian(t, yy, p, u, jac), rtol=RTOL, atol=ATOL)
+            rows.extend(sol[1:])
+            y = sol[-1]
+        cpu = time.process_time() - t0
+        best = cpu if best is None else min(best, cpu)
+        states = np.array(rows)
+    return best, error(states)
 
 
 def run_libcellml_python():
@@ -128,6 +162,9 @@ def main():
         rows.append(("myoforge CVODE + KLU, in C", cpu, err))
     cpu, err, all_stats["lsoda"] = run_myoforge("lsoda")
     rows.append(("myoforge LSODA (SciPy), compiled kernels + Jacobian", cpu, err))
+    direct = run_odeint_direct()
+    rows.append(("  SciPy odeint called directly on the same kernels", *direct))
+    lsoda_overhead = cpu / direct[0]
     mk = run_myokit()
     if mk is not None:
         rows.insert(0, ("Myokit CVODES (protocol edges)", *mk))
@@ -141,6 +178,7 @@ def main():
     print(f"{'backend':55s} {'CPU s':>8s} {'max error':>10s} {'speed-up vs ' + base_name.split()[0]:>22s}")
     for name, c, e in rows:
         print(f"{name:55s} {c:8.3f} {e:10.2e} {base_cpu / c:21.1f}x")
+    print(f"myoforge LSODA / direct odeint on the same kernels: {lsoda_overhead:.2f}x (the backend's own cost)")
     for name, st in all_stats.items():
         print(f"myoforge {name} statistics: {st}")
     if mk is not None and cvode_available():

@@ -246,6 +246,7 @@ def simulate(
     rtol_v, atol_v = _tolerances(kernel, rtol, atol, error_control)
 
     edges = _segments(kernel, p, t0, t_end, proto_list, t_eval)
+    _check_start(kernel, t0, y, p, proto_list)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     sens = None
@@ -322,6 +323,25 @@ def simulate(
     return result
 
 
+def _check_start(kernel, t0, y, p, proto_list):
+    """Refuse a right-hand side that is not finite at the start (x' = 1/t from t = 0), naming the rate.
+
+    Inside a segment the model is evaluated at times clipped 1e-9 of the segment into its interior (the
+    module's docstring says why), so neither integrator ever sees the start time itself: a rate singular
+    there would be integrated from t0 + 1e-9 (b - a) on, and the run would "succeed"."""
+    if kernel.n_states == 0:
+        return
+    u = np.array([pr.value(t0) for pr in proto_list], dtype=float)
+    with np.errstate(all="ignore"):
+        rates = kernel.module.rhs(float(t0), np.ascontiguousarray(y, dtype=float), p, u)
+    if np.isfinite(rates).all():
+        return
+    state = dict(zip(kernel.state_names, y))
+    raise IntegrationError(f"{kernel.name}: the right-hand side is not finite at the start time t = {t0:g} (a "
+                           "singularity of the model there, or an initial value or parameter that makes one)",
+                           t0, state, dict(zip(kernel.input_names, u)), culprit(kernel, t0, y, p, u))
+
+
 def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress):
     """ODEPACK LSODA (scipy odeint), restarted on every segment; the RHS is a Python callable."""
     mod = kernel.module
@@ -355,7 +375,7 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
 
             def f(t, yy):
                 last_seen[0], last_seen[1] = t, yy
-                return _watch(t, yy, rhs_k(min(max(t, lo), hi), yy, p, u, dydt))
+                return rhs_k(min(max(t, lo), hi), yy, p, u, dydt)
 
             def jf(t, yy):
                 return jac_k(min(max(t, lo), hi), yy, p, u, jac)
@@ -368,7 +388,7 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
 
             def f(t, yy):
                 last_seen[0], last_seen[1] = t, yy
-                return _watch(t, yy, rhs_k(set_inputs(t), yy, p, u, dydt))
+                return rhs_k(set_inputs(t), yy, p, u, dydt)
 
             def jf(t, yy):
                 return jac_k(set_inputs(t), yy, p, u, jac)
@@ -379,12 +399,21 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         times = np.concatenate([[a], t_eval[out_k:k_end]])
         if times[-1] != b:
             times = np.append(times, b)
-        with warnings.catch_warnings():  # a failure is reported below, by us, with the time and state
-            warnings.simplefilter("ignore", ODEintWarning)
-            sol, info = odeint(f, y, times, Dfun=jf, tfirst=True, rtol=rtol_v, atol=atol_v, hmax=max_step,
-                               mxstep=max_steps, full_output=True, printmessg=False)
+        def integrate(rhs):
+            with warnings.catch_warnings():  # a failure is reported below, by us, with the time and state
+                warnings.simplefilter("ignore", ODEintWarning)
+                return odeint(rhs, y, times, Dfun=jf, tfirst=True, rtol=rtol_v, atol=atol_v, hmax=max_step,
+                              mxstep=max_steps, full_output=True, printmessg=False)
+
+        sol, info = integrate(f)
         ok = info["message"].startswith("Integration successful")
         finite = np.all(np.isfinite(sol), axis=1)
+        if not (ok and finite.all()):
+            # the failure's diagnosis: the segment once more (deterministic, so the same steps), every rate
+            # checked, for the first finite state whose rate is not finite; a successful run pays no check
+            seen = list(last_seen)
+            integrate(lambda t, yy: _watch(t, yy, f(t, yy)))
+            last_seen[:] = seen
         if ok and not finite.all():
             # ODEPACK does not check for NaN: report the last output where the solution was finite
             k_bad = int(np.argmin(finite))

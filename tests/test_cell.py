@@ -256,3 +256,63 @@ def test_cvode_retries_with_a_fresh_jacobian_after_convergence_failure():
     else:
         assert "CV_CONV_FAILURE" in r.stats["retried"]
         assert np.all(np.isfinite(r.states))
+
+
+SINGULAR_AT_ZERO = """<?xml version="1.0"?>
+<model xmlns="http://www.cellml.org/cellml/1.0#" xmlns:cellml="http://www.cellml.org/cellml/1.0#" name="singular">
+  <component name="c">
+    <variable name="t" units="dimensionless"/>
+    <variable name="x" units="dimensionless" initial_value="0"/>
+    <math xmlns="http://www.w3.org/1998/Math/MathML">
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>x</ci></apply>
+        <apply><divide/><cn cellml:units="dimensionless">1</cn><ci>t</ci></apply></apply>
+    </math>
+  </component>
+</model>
+"""
+
+
+@pytest.mark.parametrize("backend", ["lsoda", "cvode"])
+def test_a_rate_singular_at_the_start_fails_naming_the_variable(tmp_path, backend):
+    """x' = 1/t from t = 0: the clipped evaluation inside a segment (1e-9 of it) used to hide the
+    singularity, and the run 'succeeded' with x(2) = 21.7 on both backends."""
+    from conftest import compiled
+
+    from myoforge.check import check_one
+
+    if backend == "cvode" and not cvode_available():
+        pytest.skip("CVODE backend not built")
+    f = tmp_path / "singular.cellml"
+    f.write_text(SINGULAR_AT_ZERO)
+    kernel = Kernel(compiled(f))
+    with pytest.raises(IntegrationError, match=r"not finite at the start time t = 0") as info:
+        simulate(kernel, 2.0, backend=backend)
+    assert "d(c/x)/dt" in str(info.value)
+    # from t = 1 the same model is regular: ln 2 at t = 2
+    r = simulate(kernel, 1.0, t0=1.0, backend=backend, rtol=1e-8, atol=1e-10)
+    assert r["c/x"][-1] == pytest.approx(np.log(2.0), rel=1e-6)
+    assert check_one(f)["outcome"] == "simulation_failed"
+
+
+def test_lsoda_checks_the_rates_only_when_a_segment_fails(monkeypatch):
+    """The per-evaluation finiteness check cost 1.8 us of every right-hand side (LSODA 2-2.9x a direct
+    odeint call on the same kernels; benchmarks/cell.py prints the ratio): a successful run does a number
+    of checks that does not grow with the evaluations, and a failing one still names the rate (the NaN
+    test in test_cli_sweep.py)."""
+    import myoforge.runtime.cell as cell
+
+    calls = []
+
+    class CountingNumpy:
+        def __getattr__(self, name):
+            return getattr(np, name)
+
+        @staticmethod
+        def isfinite(x, *a, **k):
+            calls.append(1)
+            return np.isfinite(x, *a, **k)
+
+    monkeypatch.setattr(cell, "np", CountingNumpy())
+    r = simulate(Kernel("shorten_fast"), 100.0, backend="lsoda")
+    assert r.stats["rhs_evaluations"] > 1000
+    assert len(calls) < 100 + 2 * r.stats["segments"], (len(calls), r.stats["rhs_evaluations"])
