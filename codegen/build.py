@@ -42,7 +42,7 @@ import time
 from functools import lru_cache
 from pathlib import Path
 
-from .errors import CompileError
+from .errors import CacheError, CompileError
 
 log = logging.getLogger("myoforge.codegen")
 TIMINGS = "timings.json"  # in a cache entry: the seconds of each stage of the build that made it
@@ -389,10 +389,26 @@ def build_cached(key: str, module_name: str, write_kernels, wrapper) -> object:
     if key in _loaded:
         return _loaded[key]
     root = cache_dir()
-    root.mkdir(parents=True, exist_ok=True)
     entry = root / key
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     so = entry / f"{module_name}{suffix}"
+    if _entry_problem(entry, so) is None:
+        # a finished entry needs no lock to be read (entries are published whole by os.replace and never
+        # changed in place), so a read-only cache serves what it holds; one that does not import is
+        # quarantined and rebuilt under the lock below
+        try:
+            module = import_extension(module_name, so)
+        except Exception:  # noqa: BLE001
+            pass
+        else:
+            _loaded[key] = module
+            return module
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        open(root / f"{key}.lock", "w").close()
+    except OSError as exc:
+        raise CacheError(f"the kernel cache {root} cannot be written ({exc.strerror or exc}), and it holds no "
+                         f"usable build of {module_name}: point MYOFORGE_CACHE_DIR to a writable folder") from None
     for attempt in (1, 2):
         with open(root / f"{key}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)

@@ -90,3 +90,12 @@ class CompileError(CodegenError):
         self.output = output
         cmd = command if isinstance(command, str) else " ".join(command)
         super().__init__(f"{message}\ncommand: {cmd}\noutput:\n{output}")
+
+
+class CacheError(CodegenError):
+    """The kernel cache cannot be used for a build.
+
+    Likely causes: the cache folder is read-only (a shared or packaged cache) or its disk is full.  A
+    read-only cache still serves the models it holds; to build new ones, point ``MYOFORGE_CACHE_DIR`` to a
+    writable folder.
+    """

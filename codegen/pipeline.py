@@ -44,6 +44,7 @@ class GeneratedSources:
     wrapper_pyx: str
     ir: object
     timings: dict = field(default_factory=dict)
+    warnings: tuple = ()  # the front end's (repairs, libcellml's, values set from a parameter file), as text
 
     def write(self, folder) -> tuple[str, str]:
         """Write ``<module>_kernel.c/.h`` and ``<module>.pyx`` into ``folder``; return the .c and .pyx names."""
@@ -272,7 +273,7 @@ def generate_in_child(run) -> GeneratedSources | None:
             os.environ["MYOFORGE_NO_CRASH_GUARD"] = "1"
             src = run()
             data = pickle.dumps((src.module_name, src.prefix, src.kernel_c, src.kernel_h, src.wrapper_pyx,
-                                 src.timings))
+                                 src.timings, tuple(getattr(src.ir, "warnings", ()))))
             with os.fdopen(w, "wb") as pipe:
                 pipe.write(data)
             code = 0
@@ -285,8 +286,9 @@ def generate_in_child(run) -> GeneratedSources | None:
     _, status = os.waitpid(pid, 0)
     if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0 and data):
         return None
-    module_name, prefix, kernel_c, kernel_h, wrapper_pyx, timings = pickle.loads(data)
-    return GeneratedSources(module_name, prefix, kernel_c, kernel_h, wrapper_pyx, ir=None, timings=timings)
+    module_name, prefix, kernel_c, kernel_h, wrapper_pyx, timings, warnings = pickle.loads(data)
+    return GeneratedSources(module_name, prefix, kernel_c, kernel_h, wrapper_pyx, ir=None, timings=timings,
+                            warnings=warnings)
 
 
 def options_of(inputs, parameters, outputs, passes, strict=False, parameter_file=None,
@@ -336,10 +338,33 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
             src = run()
         name = src.write_kernels(folder)
         (Path(folder) / build.TIMINGS).write_text(json.dumps({"generate": src.timings}, indent=1) + "\n")
+        replaced = [w for w in (src.warnings or getattr(src.ir, "warnings", ()))
+                    if "(parameter-file)" in w and "replaced by" in w]
+        (Path(folder) / REPLACED_VALUES).write_text(json.dumps(replaced) + "\n")
         return name
 
     # the wrapper is cythonized while the kernels are generated
-    return build.build_cached(key, module_name, write_kernels, lambda: wrapper_for(module_name, path.name))
+    module = build.build_cached(key, module_name, write_kernels, lambda: wrapper_for(module_name, path.name))
+    _warn_replaced_values(module)
+    return module
+
+
+REPLACED_VALUES = "replaced_values.json"  # in a cache entry: the model's own values a parameter file replaced
+
+
+def _warn_replaced_values(module) -> None:
+    """A parameter file's [values] fill what a model leaves out; one that replaces a value the model has is
+    said on every load of the module (cache hits too), one warning per value."""
+    import warnings
+
+    path = Path(getattr(module, "__file__", "") or ".").parent / REPLACED_VALUES
+    try:
+        replaced = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    for text in replaced:
+        warnings.warn(f"{text} (the file's own value is overridden: to change a value for one run, use --set "
+                      "C/V=VALUE or parameters=)", stacklevel=3)
 
 
 def describe(path, strict: bool = False, parameter_file=None, roles=None) -> dict:

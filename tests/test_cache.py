@@ -297,3 +297,28 @@ def test_a_cache_hit_imports_neither_sympy_nor_libcellml(tmp_path):
     assert len([d for d in tmp_path.iterdir() if d.is_dir()]) == 1
     hit = subprocess.run(run, env=env, capture_output=True, text=True, check=True).stdout.split("\n")[-2]
     assert hit == "[]"
+
+
+def test_a_read_only_cache_serves_what_it_holds_and_a_build_names_the_fix(tmp_path, monkeypatch):
+    """A cache on a read-only file system (a shared or packaged cache) used to be unusable even for models it
+    held ('[Errno 30] ... <key>.lock'): the lock is taken only to build."""
+    import builtins
+    import errno
+
+    from myoforge.codegen.errors import CacheError
+
+    monkeypatch.setenv("MYOFORGE_CACHE_DIR", str(tmp_path))
+    build._loaded.clear()  # an earlier test's module would be a hit in memory, not in this cache
+    compile_model(MODEL, inputs=["membrane/i_stim"])
+    build._loaded.clear()  # as a new process would
+
+    def read_only(file, mode="r", *args, **kwargs):
+        if any(c in mode for c in "wax+"):
+            raise OSError(errno.EROFS, "Read-only file system", str(file))
+        return builtins.open(file, mode, *args, **kwargs)
+
+    monkeypatch.setattr(build, "open", read_only, raising=False)
+    assert compile_model(MODEL, inputs=["membrane/i_stim"]).N_STATES == 2
+    with pytest.raises(CacheError, match=r"cannot be written \(Read-only file system\).*MYOFORGE_CACHE_DIR"):
+        compile_model(MODEL, inputs=[])  # another key: a build
+    assert not list(tmp_path.glob("*.tmp-*"))
