@@ -44,6 +44,11 @@ from .fem import (GAUSS3_W, GAUSS3_X, VTK_HEX27, HexMesh, box_mesh, gauss_points
 
 # -- the material law ----------------------------------------------------------
 
+# the loosest Newton tolerance :meth:`Mechanics.solve` takes, relative to the problem's scale: on a 3-unit whole
+# muscle of 30 ms, 1e-6 moves the force trace by 5e-9 of its peak, 1e-4 by 4e-3 and 1e-2 by 0.2
+MAX_TOL = 1e-6
+
+
 @dataclass
 class MuscleMaterial:
     """Mooney-Rivlin plus the thesis' fibre stress (eqs. 3.46-3.52); stresses in MPa."""
@@ -379,6 +384,14 @@ class Mechanics:
         """Indices of nodes whose reference position X (n, 3) satisfies ``predicate(X)`` (a boolean array)."""
         return np.nonzero(predicate(self.mesh.nodes))[0]
 
+    def force_scale(self) -> float:
+        """A nodal force of this problem (N): the material's largest stress (MPa) on a mean element face (mm^2),
+        the floor of Newton's convergence test."""
+        mat = self.material
+        stress = max(abs(mat.c1), abs(mat.c2), abs(mat.sigma_active), abs(mat.sigma_passive))
+        face = (self.volume / len(self.mesh.elements)) ** (2.0 / 3.0)
+        return max(stress * face, 1e-300)
+
     def solve(self, fixed, u0=None, p0=None, load_steps: int = 1, tol: float = 1e-9, max_newton: int = 25,
               activation_ramp: bool = True, verbose: bool = False) -> Solution:
         """Static equilibrium with prescribed displacements.
@@ -387,12 +400,16 @@ class Mechanics:
         over ``load_steps`` from the start, with the surface pressures, and with the activation if
         ``activation_ramp``).
         Newton with the consistent tangent and backtracking on the residual norm; converged when
-        the free residual's max norm is below ``tol`` (relative to the first step's, with an absolute floor)."""
+        the free residual's max norm is below ``tol`` times the problem's scale: the larger of the first
+        residual and :meth:`force_scale` (a nodal force of the material's largest stress on an element's face),
+        so that the same ``tol`` means the same accuracy in any units and at any size; ``tol`` may be at most
+        :data:`MAX_TOL` (a looser one leaves the equilibrium unsolved rather than approximated)."""
         m = self.mesh
         if int(load_steps) != load_steps or load_steps < 1:
             raise ValueError(f"load_steps must be a positive integer, got {load_steps!r}")
-        if not (np.isfinite(tol) and tol > 0) or int(max_newton) != max_newton or max_newton < 1:
-            raise ValueError(f"tol must be positive and max_newton a positive integer, got {tol!r}, {max_newton!r}")
+        if not (np.isfinite(tol) and 0 < tol <= MAX_TOL) or int(max_newton) != max_newton or max_newton < 1:
+            raise ValueError(f"tol must lie in (0, {MAX_TOL:g}] (relative to the problem's force scale) and max_newton "
+                             f"be a positive integer, got {tol!r}, {max_newton!r}")
         u = np.zeros((m.n_nodes, 3)) if u0 is None else np.array(u0, dtype=float)
         p = np.zeros(m.n_pressure) if p0 is None else np.array(p0, dtype=float)
         if u.shape != (m.n_nodes, 3) or p.shape != (m.n_pressure,):
@@ -439,10 +456,10 @@ class Mechanics:
                     rn = float(np.max(np.abs(R))) if R.size else 0.0
                     history.append(rn)
                     if r0 is None:
-                        r0 = max(rn, 1e-12)
+                        r0 = max(rn, self.force_scale())
                     if verbose:
                         print(f"load step {step}/{load_steps} Newton {it}: |R| = {rn:.3e}")
-                    if rn <= tol * max(r0, 1.0) or rn < 1e-14:
+                    if rn <= tol * r0:
                         break
                     if it >= max_newton:
                         raise IntegrationError(f"Newton did not converge in load step {step} "

@@ -413,3 +413,41 @@ def test_the_generated_material_kernel_is_built():
 
     assert generated_kernel() is not None, ("myoforge.runtime._material is missing: the install dropped the optional "
                                             "extension; see the build log (pip install -v) for the reason")
+
+
+def test_newtons_tolerance_is_bounded_and_relative_to_the_problems_scale():
+    """tol = 1e300 used to run no Newton iteration at all (force at its initial value, rc 0): refused. The
+    test is relative to the problem's force scale, so a stretch of a soft and of a 1000x stiffer material,
+    in the same units, is solved to the same relative accuracy in the same number of iterations (with an
+    absolute floor of 1 N, the soft one's first residual set the test and the stiff one's was over-solved)."""
+    from myoforge.runtime.mechanics import MAX_TOL
+
+    m = Mechanics(box_mesh(shape=(1, 1, 1)), MAT, fibre=(1, 0, 0))
+    f = _faces(m)
+    bc = [(f["x0"], 0, 0.0), (f["x1"], 0, 0.2), (f["y0"], 1, 0.0), (f["z0"], 2, 0.0)]
+    for bad in (1e300, 1e-2, 10 * MAX_TOL, 0.0, float("nan")):
+        with pytest.raises(ValueError, match="tol must lie in"):
+            m.solve(bc, tol=bad)
+    errors, iterations = [], []
+    for scale in (1e-3, 1.0, 1e3):
+        mat = MuscleMaterial(c1=2.0 * scale, c2=3.0 * scale, A2_max=1.0, sigma_active=0.3 * scale,
+                             sigma_passive=0.3 * scale)
+        ms = Mechanics(box_mesh(shape=(1, 1, 1)), mat, fibre=(1, 0, 0))
+        sol = ms.solve(bc, tol=MAX_TOL)
+        p, _, lat = _uniaxial_exact(mat, 1.2)
+        errors.append(np.max(np.abs(sol.p - p)) / abs(p))
+        iterations.append(sol.stats["newton_iterations"])
+        assert ms.force_scale() == pytest.approx(m.force_scale() * scale)
+    assert len(set(iterations)) == 1, iterations
+    assert max(errors) < 1e-5 and max(errors) / min(errors) < 10, errors
+
+
+def test_the_configurations_newton_tolerance_is_bounded(tmp_path):
+    from myoforge.runtime.muscle import ConfigError
+    from myoforge.runtime.muscle.run import load_configuration
+
+    for tol in ("1e300", "1e-2"):
+        p = tmp_path / "c.toml"
+        p.write_text(f"[mechanics]\ntol = {tol}\n")
+        with pytest.raises(ConfigError, match=r"\[mechanics\] tol: must be at most 1e-06"):
+            load_configuration(p)
