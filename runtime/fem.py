@@ -104,6 +104,9 @@ def read_mesh(path, labels: str | None = None) -> HexMesh:
     name of per-element labels (e.g. compartments), if any."""
     import meshio
 
+    from .io import regular_file
+
+    regular_file(path, "mesh file")
     try:
         mm = meshio.read(path)
     except Exception as exc:  # meshio raises many types

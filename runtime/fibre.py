@@ -183,6 +183,18 @@ def stimulus_gain(kernel: Kernel, roles: CellRoles, p, y=None) -> float:
     return float(g)
 
 
+MAX_FIBRE_STEPS = 10**8  # splitting steps of one run: 1e3 s of the thesis' 0.01 ms steps, days of CPU
+
+
+def check_step_count(duration: float, dt: float, nodes: int, option: str = "dt (--dt)") -> None:
+    """Refuse, before starting, a run of more than :data:`MAX_FIBRE_STEPS` steps, with its estimate."""
+    steps = duration / dt
+    if steps > MAX_FIBRE_STEPS:
+        hours = steps * nodes * 0.4e-6 / 3600.0  # about 0.4 us per node and step (the SDIRK2 batch kernels)
+        raise ValueError(f"dt = {dt:g} ms over {duration:g} ms is {steps:.3g} splitting steps of {nodes} nodes (about "
+                         f"{hours:.3g} CPU hours), more than {MAX_FIBRE_STEPS:.0e}: increase {option}")
+
+
 @dataclass
 class FibreParameters:
     """Tissue parameters (thesis 3.2.3), in mm, ms, mS, uA, uF."""
@@ -470,8 +482,9 @@ class Fibre:
         C_m = C_role if C_role is not None else r.capacitance_value
         if C_m is None:
             raise ValueError(f"{k.name}: the stimulus {r.stimulus} is a current per capacitance and the model "
-                             "declares no specific capacitance; give capacitance_value [uF/cm^2] "
-                             "(CellRoles.for_kernel(kernel, capacitance_value=1.0))")
+                             "declares no specific capacitance: give it in uF/cm^2, with --capacitance 1.0 on the command "
+                             "line (myoforge simulate-fibre), CellRoles.for_kernel(kernel, capacitance_value=1.0) in "
+                             "Python, or declare the model's own as the capacitance role (--role capacitance=C/V)")
         return C_m, np.sign(g) / (C_m * fs)
 
     # -- linear algebra -----------------------------------------------------
@@ -635,6 +648,7 @@ class Fibre:
                     f"recording {self.n} nodes over {duration:g} ms", "dt_record (--dt-record) or dt_murf")
         if not np.all(np.isfinite(np.asarray(firing_times, dtype=float))):
             raise ValueError("firing times must be finite")
+        check_step_count(duration, dt, self.n)
         n_steps = int(round(duration / dt))
         if abs(n_steps * dt - duration) > 1e-9 * max(duration, 1.0) or n_steps < 1:
             raise ValueError(f"dt = {dt} ms must divide the duration {duration} ms")

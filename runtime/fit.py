@@ -47,11 +47,15 @@ def read_target_csv(path, names=None) -> Target:
     The header names the columns, as ``simulate-cell --save out.csv`` writes them (``name [units]``; the units
     are dropped); the first column is the time.  ``names`` keeps only those variables. Empty cells are skipped
     (traces may have their own times)."""
+    from .io import regular_file
+
     try:
-        with open(path, newline="") as f:
+        with open(regular_file(path, "target file"), newline="") as f:
             rows = list(csv.reader(f))
     except OSError as exc:
         raise FitError(f"cannot read the target file {path}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise FitError(str(exc)) from None
     if len(rows) < 2:
         raise FitError(f"{path}: needs a header and at least one row")
     header = [h.split(" [", 1)[0].strip() for h in rows[0]]

@@ -101,3 +101,19 @@ def load_checked_npz(path, what: str = "file") -> dict:
     if str(stored) != _digest(arrays):
         raise DamagedFileError(f"{path}: the {what}'s contents do not match its checksum (changed on disk)")
     return arrays
+
+
+def regular_file(path, what: str = "file") -> Path:
+    """``path`` if it is a regular file, else a ValueError naming it: a FIFO, a device or a folder read as a
+    file would hang the reader or fail deep inside a library."""
+    import stat
+
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: cannot read ({exc.strerror})") from None
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+        raise ValueError(f"{what} {path}: is {kind}; give a regular file")
+    return path

@@ -120,7 +120,15 @@ class Kernel:
         return self._index(self.state_names, name, "state")
 
     def parameter_index(self, name: str) -> int:
-        return self._index(self.parameter_names, name, "parameter")
+        try:
+            return self._index(self.parameter_names, name, "parameter")
+        except KeyError as exc:
+            declared = ", ".join(self.parameter_names[:8]) + (" ..." if len(self.parameter_names) > 8 else "")
+            raise KeyError(f"{exc.args[0]}: the kernel module was compiled with {len(self.parameter_names)} run-time "
+                           f"parameter(s) ({declared or 'none'}). A constant becomes one at compile time: "
+                           f"compile_model(..., parameters=['{name}']) or parameters='all' in Python, "
+                           f"--parameter {name} or --all-parameters on the command line (myoforge compile, "
+                           "simulate-cell)") from None
 
     def input_index(self, name: str) -> int:
         return self._index(self.input_names, name, "input")

@@ -26,14 +26,14 @@ def plot_cell(result, path, variables=None, title=None):
     if stim is not None and stim in result.names():
         on = np.abs(np.asarray(result[stim])) > 0
     for ax, name in zip(axes[:, 0], variables):
-        ax.plot(result.t, result[name], lw=1)
-        ax.set_ylabel(f"{_label(name)}\n[{_units(result.units(name))}]")
+        ax.plot(result.t, result[name], lw=1, label=name)
+        ax.set_ylabel(f"{_label(name)}\n[{_units(result.units(name))}]", fontsize=9)
         ax.grid(alpha=0.3)
         if on is not None and on.any():
             ax.fill_between(result.t, 0, 1, where=on, transform=ax.get_xaxis_transform(), color="0.5",
                             alpha=0.3, lw=0, label=f"stimulus on ({stim.rsplit('/', 1)[-1]})")
-    if on is not None and on.any():
-        axes[0, 0].legend(loc="upper right", fontsize=8)
+    for ax in axes[:, 0]:  # the full component/variable name (the axis label may be cut)
+        ax.legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel(f"time [{_units(result.units(k.voi_name))}]")
     fig.suptitle(title or k.name)
     fig.tight_layout()
@@ -84,10 +84,14 @@ def plot_fibre(result, path, positions=None, title=None):
     plt.close(fig)
 
 
-def _label(name: str) -> str:
-    """``component/variable`` as an axis label: the variable, then its component in brackets."""
+def _label(name: str, width: int = 22) -> str:
+    """``component/variable`` as an axis label: the variable, then its component in brackets on a line of its
+    own, each cut to ``width`` characters (the panel's legend has the full name)."""
+    def cut(text):
+        return text if len(text) <= width else text[: width - 3] + "..."
+
     comp, _, var = name.rpartition("/")
-    return f"{var} ({comp})" if comp else var
+    return f"{cut(var)}\n({cut(comp)})" if comp else cut(var)
 
 
 _UNIT_NAMES = {"millivolt": "mV", "millisecond": "ms", "micromolar": "uM", "millimolar": "mM",

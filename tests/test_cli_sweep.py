@@ -267,3 +267,93 @@ def test_ctrl_c_ends_a_command_with_one_line_and_status_130(tmp_path):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert err.strip() == "myoforge: interrupted" and "Traceback" not in err
+
+
+HH = Path(__file__).parent / "models" / "hh_axon.cellml"
+
+
+def test_set_changes_a_constant_at_run_time_on_cell_and_fibre(capsys, tmp_path):
+    """--set C/V=VALUE: the CellML file is compiled with the constant as a run-time parameter (so a second
+    value needs no rebuild) and the run takes the value; a bundled model takes its declared parameters."""
+    from myoforge.cli import main
+    from myoforge.runtime import load_result
+
+    peaks = {}
+    for g in (120.0, 60.0):
+        out = tmp_path / f"hh_{g:g}.npz"
+        assert main(["simulate-cell", str(HH), "--duration", "30", "--set", f"membrane/g_Na={g}",
+                     "--save", str(out)]) == 0
+        peaks[g] = float(np.max(load_result(out)["membrane/V"]))
+    capsys.readouterr()
+    assert peaks[120.0] > 30.0 and peaks[60.0] < peaks[120.0] - 5.0, peaks
+    assert main(["simulate-cell", "shorten_fast", "--duration", "5", "--set", "wal_environment/g_Na_bar=0"]) == 0
+    assert main(["simulate-cell", "shorten_fast", "--duration", "5", "--set", "razumova/k_0=1"]) == 2
+    assert "--set razumova/k_0: shorten_fast takes at run time only its declared parameters" in capsys.readouterr().err
+    # the fibre: a squid axon's tissue (--am, --sigma-i, --sigma-e) and a halved g_Na, which conducts more slowly
+    cv = {}
+    squid = ["--am", "125", "--sigma-i", "3.33", "--sigma-e", "20"]
+    for case, extra in (("squid", squid), ("squid, g_Na 60", [*squid, "--set", "membrane/g_Na=60"]),
+                        ("thesis' tissue", [])):
+        assert main(["simulate-fibre", "--model", str(HH), "--length", "20", "--dx", "0.1", "--duration", "8",
+                     "--role", "voltage=membrane/V", "--role", "stimulus=stimulus/i_stim", "--role",
+                     "capacitance=membrane/Cm", "--firing-times", "0", "--stimulus-current", "20000", *extra]) == 0
+        out = capsys.readouterr().out
+        # the model has its own 20 ms stimulus: the fibre says that --firing-times drives it instead (item 9)
+        assert "note: the stimulus stimulus/i_stim follows --firing-times (0 ms)" in out
+        line = [ln for ln in out.splitlines() if ln.startswith("conduction velocity")][0]
+        cv[case] = float(line.split(" = ")[1].split()[0])
+    assert 0.5 * cv["squid"] < cv["squid, g_Na 60"] < 0.9 * cv["squid"], cv
+    assert abs(cv["thesis' tissue"] / cv["squid"] - 1.0) > 0.1, cv
+
+
+def test_errors_name_the_fix_in_the_interface_in_use(capsys, tmp_path):
+    """A parameter the kernel was not compiled with names compile_model's parameters= and the command line's
+    --parameter; a stimulus per capacitance names --capacitance as well as the Python call."""
+    from conftest import compiled
+
+    from myoforge.runtime import Kernel, simulate
+
+    k = Kernel(compiled(HH))
+    with pytest.raises(KeyError, match=r"compile_model\(\.\.\., parameters=\['membrane/g_Na'\]\).*--parameter "
+                                       r"membrane/g_Na"):
+        simulate(k, 1.0, parameters={"membrane/g_Na": 60.0})
+    small = Path(__file__).parent / "models" / "hh_small.cellml"  # its stimulus is in mV/ms (A/F)
+    from myoforge.cli import main
+
+    assert main(["simulate-fibre", "--model", str(small), "--length", "2", "--dx", "0.1", "--duration", "1",
+                 "--role", "voltage=membrane/V", "--role", "stimulus=membrane/i_stim"]) == 2
+    err = capsys.readouterr().err
+    assert "with --capacitance 1.0 on the command line" in err and "capacitance_value=1.0) in Python" in err
+    assert main(["simulate-fibre", "--model", str(small), "--length", "2", "--dx", "0.1", "--duration", "1",
+                 "--role", "voltage=membrane/V", "--role", "stimulus=membrane/i_stim", "--capacitance", "1.0",
+                 "--stimulus-current", "50"]) == 0
+
+
+def test_a_tiny_fibre_step_is_refused_with_its_estimate_before_the_run(capsys):
+    """8e9 steps used to start (a day of CPU): refused with the estimate, as the output-size checks do."""
+    from myoforge.cli import main
+
+    assert main(["simulate-fibre", "--dt", "1e-9", "--duration", "8", "--length", "4", "--dx", "0.125"]) == 2
+    assert "8e+09 splitting steps of 33 nodes (about" in capsys.readouterr().err
+
+
+def test_a_parameter_file_that_replaces_a_models_value_says_so_on_every_load(tmp_path):
+    """[values] fill values a model leaves out; one that replaces the file's own g_Na (120 -> 60) used to do
+    it silently.  Now a warning names the variable, the two values and the file, on the build and on every
+    cache hit after it."""
+    from myoforge.codegen import build, compile_model
+
+    pf = tmp_path / "values.toml"
+    pf.write_text('[values]\n"membrane/g_Na" = 60.0\n')
+    for _ in range(2):
+        with pytest.warns(UserWarning, match=r"variable 'g_Na': set \(parameter-file\): initial value 120 replaced "
+                                             r"by 60.0 from .*values.toml.*--set"):
+            compile_model(HH, parameter_file=pf)
+        build._loaded.clear()  # the second load as a new process makes it: from the cache
+    plain = tmp_path / "plain.toml"
+    plain.write_text('[values]\n')
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        compile_model(HH, parameter_file=plain)

@@ -1,4 +1,6 @@
 """What the figures show (own-models issue, item 5): chosen panels, distinct probe traces, marks."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -24,3 +26,49 @@ def test_centre_stimulated_probes_are_distinct_and_on_one_side():
     assert len(set(xs)) == 3 and all(x > r.x[r.stimulus_node] for x in xs)
     r = simulate_fibre("shorten_fast", 0.1, length=4.0, dx=0.125, stimulus="end", dt_record=0.05)
     assert [r.x[r.node(p)] for p in probe_positions(r)] == pytest.approx([1.0, 2.0, 3.0])
+
+
+def test_the_force_figures_raster_legend_is_outside_the_raster(tmp_path, monkeypatch):
+    """The raster's legend sat in its upper left corner and hid spikes (unit 4 at about 2 ms)."""
+    import matplotlib.pyplot as plt
+
+    from myoforge.runtime.muscle.force import plot_force
+
+    figures = []
+    monkeypatch.setattr(plt, "close", lambda fig=None: figures.append(fig))
+    t = np.arange(1.0, 51.0)
+    spikes = [[2.0, 30.0], [5.0], [1.0, 2.0, 3.0], [2.0, 20.0]]
+    plot_force(tmp_path / "force.png", t, np.sqrt(t), spikes, np.array([True, True, False, False]))
+    fig = figures[-1]
+    fig.canvas.draw()
+    raster = fig.axes[1]
+    box, legend = raster.get_window_extent(), raster.get_legend().get_window_extent()
+    assert legend.x0 >= box.x1, (legend, box)  # wholly to the right of the raster
+    assert (tmp_path / "force.png").stat().st_size > 0
+    plt.close(fig)
+
+
+def test_a_long_component_name_stays_inside_the_cell_figure(tmp_path, monkeypatch):
+    """COMPUTE_CONCENTRATION_AND_VOLTAGE_DERIVATIVES/V ran off the figure's left edge as the y label: the
+    label is cut, on two lines, and the panel's legend has the full name."""
+    import matplotlib.pyplot as plt
+    from conftest import compiled
+
+    from myoforge.runtime import Kernel, simulate
+    from myoforge.runtime.plot import plot_cell
+
+    long = "COMPUTE_CONCENTRATION_AND_VOLTAGE_DERIVATIVES"
+    src = (Path(__file__).parent / "models" / "hh_small.cellml").read_text()
+    f = tmp_path / "long_names.cellml"
+    f.write_text(src.replace('<component name="membrane">', f'<component name="{long}">'))
+    k = Kernel(compiled(f))
+    r = simulate(k, 5.0)
+    figures = []
+    monkeypatch.setattr(plt, "close", lambda fig=None: figures.append(fig))
+    plot_cell(r, tmp_path / "cell.png", variables=[f"{long}/V"])
+    fig = figures[-1]
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    label = ax.yaxis.label.get_window_extent()
+    assert label.x0 >= 0 and label.x1 <= fig.bbox.x1 and label.y0 >= 0 and label.y1 <= fig.bbox.y1, label
+    assert f"{long}/V" in [t.get_text() for t in ax.get_legend().get_texts()]

@@ -321,6 +321,8 @@ def test_cli_run_folder_and_compare(tmp_path, capsys):
     ("[murf]\nlengthmm = 3\n", r"\[murf\] lengthmm: unknown key"),
     ("[mechanics]\nattachments = \"glued\"\n", r"\[mechanics\] attachments: must be"),
     ("[murf]\nstimulus_step = \"membrane\"\n", r"\[murf\] stimulus_step: must be reaction or diffusion"),
+    ("[murf]\ndt_ms = 1e-9\n", r"\[murf\] dt_ms: dt = 1e-09 ms over 500 ms is 5e\+11 splitting steps of 513 nodes "
+                             r"\(about .* CPU hours\)"),
 ])
 def test_simulation_configuration_errors(tmp_path, text, message):
     from myoforge.runtime.muscle import ConfigError
@@ -642,3 +644,50 @@ def test_murf_options_are_checked_once_and_reach_their_consumer():
         pool = MurfPool(np.array([False]), settings)
         pool.advance(0.0, 2.0, [np.array([0.0])])  # the pool reads the same width
     assert not np.array_equal(runs[0.1][0], runs[0.5][0])  # a longer pulse: another fibre
+
+
+def test_compare_force_refuses_unsorted_non_finite_and_zero_traces(tmp_path, capsys):
+    """Rows in descending time gave R^2 -0.0000 (0.9970 sorted), NaN/inf/all-zero traces printed nan, all
+    with rc 0."""
+    from myoforge.cli import main
+
+    t = np.arange(1.0, 41.0)
+    F = np.stack([np.sin(t / 13.0), 0.1 * t, 0.5 * t ** 1.5], axis=1)
+    good = write_force_csv(tmp_path / "good.csv", t, F, 0.9 * np.linalg.norm(F, axis=1))
+    assert main(["compare-force", str(good), str(good)]) == 0
+    lines = good.read_text().splitlines()
+    cases = {"descending": [lines[0], *lines[:0:-1]],
+             "nan": [lines[0], *lines[1:5], lines[5].replace(lines[5].split(",")[4], "nan"), *lines[6:]],
+             "inf": [lines[0], *lines[1:3], lines[3].replace(lines[3].split(",")[2], "inf"), *lines[4:]]}
+    messages = {"descending": "the times do not increase at row 3", "nan": "row 6 has a value that is not finite",
+                "inf": "row 4 has a value that is not finite"}
+    for case, rows in cases.items():
+        bad = tmp_path / f"{case}.csv"
+        bad.write_text("\n".join(rows) + "\n")
+        assert main(["compare-force", str(good), str(bad)]) == 2
+        assert messages[case] in capsys.readouterr().err, case
+    zero = write_force_csv(tmp_path / "zero.csv", t, 0 * F, 0 * t)
+    assert main(["compare-force", str(good), str(zero)]) == 2
+    assert "zero throughout" in capsys.readouterr().err
+    assert read_force_csv(good)["F_N"] == pytest.approx(np.linalg.norm(F, axis=1), rel=1e-12)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on this platform")
+def test_a_fifo_or_a_binary_file_as_configuration_or_mesh_is_refused_not_read(tmp_path):
+    """A FIFO as the configuration or as the [mesh] file hung build-muscle (and a binary TOML gave a raw
+    codec message)."""
+    fifo = tmp_path / "pipe.toml"
+    os.mkfifo(fifo)
+    mesh_fifo = tmp_path / "mesh.vtu"
+    os.mkfifo(mesh_fifo)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[mesh]\nfile = "{mesh_fifo}"\nproximal = "zmax"\ndistal = "zmin"\n')
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe")
+    for path, message in ((fifo, "is a FIFO"), (cfg, "is a FIFO"), (binary, "not a TOML text file")):
+        run = subprocess.run([sys.executable, "-m", "myoforge", "build-muscle", str(path), "--out",
+                              str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+        assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr, run.stderr
+    run = subprocess.run([sys.executable, "-m", "myoforge", "compare-force", str(fifo), str(fifo)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "is a FIFO" in run.stderr

@@ -56,11 +56,17 @@ class ConfigError(ValueError):
 
 def read_toml(path) -> tuple[str, dict]:
     """(text, parsed tables) of a configuration file, or a ConfigError naming it."""
+    from ..io import regular_file
+
     path = Path(path)
     try:
-        text = path.read_text()
+        text = regular_file(path, "configuration").read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a TOML text file (byte {exc.start} is not UTF-8)") from None
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     try:
         return text, _toml().loads(text)
     except Exception as exc:

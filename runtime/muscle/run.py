@@ -32,7 +32,7 @@ The muscle-structure TOML (:mod:`.config`) takes four more tables::
     c2_MPa = 3.35e-3
     sigma_active_MPa = 0.3     # thesis 3.1.3
     sigma_passive_MPa = 0.3
-    tol = 1e-8
+    tol = 1e-8                 # Newton, relative to the problem's force scale; at most 1e-6
     attachments = "ends"       # the thesis: proximal and distal faces fixed; "aponeurosis": also the fibres'
                                # end faces (a rigid aponeurosis continuous with the tendon; force on both);
                                # "aponeurosis_and_origins": and their start faces (see docs/whole_muscle.md)
@@ -189,9 +189,22 @@ class SimulationConfig:
         for key in ("c1_MPa", "c2_MPa", "sigma_active_MPa", "sigma_passive_MPa", "tol"):
             if key in m and not m[key] > 0:
                 raise err(f"[mechanics] {key}", f"must be > 0, got {m[key]!r}")
+        from ..mechanics import MAX_TOL
+
+        if m.get("tol", 0.0) > MAX_TOL:
+            raise err("[mechanics] tol", f"must be at most {MAX_TOL:g} (Newton's tolerance relative to the problem's "
+                      f"force scale; a looser one leaves the mechanics unsolved), got {m['tol']!r}")
         for key in ("length_mm", "dx_mm", "dt_ms"):
             if key in f and not f[key] > 0:
                 raise err(f"[murf] {key}", f"must be > 0, got {f[key]!r}")
+        if "dt_ms" in f:
+            from ..fibre import check_step_count
+
+            try:
+                check_step_count(duration, f["dt_ms"], int(f.get("length_mm", 32.0) / f.get("dx_mm", 0.0625)) + 1,
+                                 "dt_ms")
+            except ValueError as exc:
+                raise err("[murf] dt_ms", str(exc)) from None
         if f.get("length_mm", 32.0) / f.get("dx_mm", 0.0625) > 100000:
             raise err("[murf] dx_mm", "more than 100000 MURF nodes: increase dx_mm")
         if "processes" in f and not f["processes"] >= 1:

@@ -64,6 +64,47 @@ def _times(text):
     return [_number("nonnegative")(v) for v in parts]
 
 
+def _assignment(text):
+    """--set C/V=VALUE: a constant's value at run time."""
+    name, sep, value = text.partition("=")
+    if not sep or "/" not in name.strip():
+        raise argparse.ArgumentTypeError(f"expected component/variable=VALUE, got {text!r}")
+    try:
+        v = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the value in {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"the value in {text!r} must be finite")
+    return name.strip(), v
+
+
+def _settable(parser):
+    parser.add_argument("--set", action="append", default=[], type=_assignment, metavar="C/V=VALUE",
+                        help="a constant's value for this run (repeatable); a CellML file is compiled with it as a "
+                             "run-time parameter, a bundled model takes its declared parameters")
+
+
+def _with_set(model: str, compile_parameters: list, assignments) -> list:
+    """The compile-time parameters plus the constants --set names (for a CellML file; a bundled model is
+    checked against its declared parameters when the values are applied)."""
+    if not assignments or not (model.endswith(".cellml") or Path(model).exists()):
+        return compile_parameters
+    extra = [n for n, _ in assignments if n not in compile_parameters]
+    return ["all"] if "all" in compile_parameters else [*compile_parameters, *extra]
+
+
+def _set_values(kernel, assignments, model: str) -> dict:
+    """--set's {name: value}, every name a run-time parameter of ``kernel`` (loaded from ``model``)."""
+    values = dict(assignments)
+    for name in values:
+        if name not in kernel.parameter_names:
+            raise ValueError(f"--set {name}: {model} takes at run time only its declared parameters "
+                             f"({', '.join(kernel.parameter_names) or 'none'}); give the CellML file "
+                             f"({_bundled_file(model) or 'its path'}) to set another constant (it is then compiled "
+                             "as a parameter)")
+    return values
+
+
 def _source(parser):
     parser.add_argument("--strict", action="store_true",
                         help="no lenient repairs: the file must be valid CellML as it stands")
@@ -254,8 +295,9 @@ def _cmd_simulate_cell(args):
     from myoforge.runtime import parse_protocol, simulate
 
     _check_targets(args, (".npz", ".csv"))
-    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file,
-                          args.missing_values, _role_args(args))
+    kernel = _load_kernel(args.model, (args.input, _with_set(args.model, args.parameter, args.set), args.output),
+                          args.strict, args.parameter_file, args.missing_values, _role_args(args))
+    values = _set_values(kernel, args.set, args.model)
     inputs = {}
     if args.protocol and args.protocol != "builtin":
         if not kernel.input_names:
@@ -271,7 +313,7 @@ def _cmd_simulate_cell(args):
     dt_out = args.dt_out or args.duration / 20000.0
     result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
                       atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True,
-                      sensitivities=args.sensitivity or None)
+                      sensitivities=args.sensitivity or None, parameters=values or None)
     a2 = kernel.roles.get("crossbridge_a2", {}).get("name")
     print(result.summary(extra=a2))
     if args.sensitivity:
@@ -316,7 +358,7 @@ def _cmd_fit(args):
         checked_target(args.save, (".toml",), "--save")
     fitted = [n for n in args.parameter if n != "all"]
     cellml = args.model.endswith(".cellml") or Path(args.model).exists()
-    compiled = [n for n in args.parameter] if cellml else []
+    compiled = _with_set(args.model, [n for n in args.parameter], args.set) if cellml else []
     kernel = _load_kernel(args.model, (args.input, compiled, args.output), args.strict, args.parameter_file,
                           args.missing_values, _role_args(args))
     target = read_target_csv(args.target, args.fit_variable or None)
@@ -330,8 +372,11 @@ def _cmd_fit(args):
     if unknown:
         raise ValueError(f"--bound: '{sorted(unknown)[0]}' is not among the fitted --parameter names")
     print(f"fitting {', '.join(fitted)} of {kernel.name} to {', '.join(target.traces)} from {args.target}")
+    values = _set_values(kernel, [(n, v) for n, v in args.set if n not in fitted], args.model)
+    initial = {n: v for n, v in args.set if n in fitted}  # --set on a fitted parameter: where the fit starts
     result = fit(kernel, target, fitted, bounds=bounds, log_scale=not args.linear, inputs=inputs, rtol=args.rtol,
-                 atol=args.atol, max_iterations=args.max_iterations)
+                 atol=args.atol, max_iterations=args.max_iterations, initial=initial or None,
+                 fixed_parameters=values or None)
     print(result.summary())
     if args.save:
         lines = [f"# fitted by myoforge fit to {args.target}: cost {result.cost:.6g}, {result.message}", "[values]"]
@@ -350,8 +395,9 @@ def _cmd_simulate_fibre(args):
     _check_targets(args, (".npz",))
     from myoforge.runtime.fibre import CellRoles
 
-    kernel = _load_kernel(args.model, (args.input, args.parameter, args.output), args.strict, args.parameter_file,
-                          args.missing_values, _role_args(args))
+    kernel = _load_kernel(args.model, (args.input, _with_set(args.model, args.parameter, args.set), args.output),
+                          args.strict, args.parameter_file, args.missing_values, _role_args(args))
+    values = _set_values(kernel, args.set, args.model)
     roles = CellRoles.for_kernel(kernel, capacitance_value=args.capacitance)
     stim = args.stimulus
     if stim not in ("end", "centre", "center"):
@@ -364,8 +410,14 @@ def _cmd_simulate_fibre(args):
                             firing_times=firing, dt=args.dt, splitting=args.split, theta=theta,
                             coupling=args.coupling, reaction=args.reaction, dt_record=args.dt_record,
                             progress=True, roles=roles, stimulus_current=args.stimulus_current,
-                            stimulus_step=args.stimulus_step, adaptive=args.adaptive)
+                            stimulus_step=args.stimulus_step, adaptive=args.adaptive, cell_parameters=values or None,
+                            **{k: v for k, v in (("Am", args.am), ("sigma_i", args.sigma_i), ("sigma_e", args.sigma_e))
+                               if v is not None})
     st = result.stats
+    stim_input = roles.stimulus
+    if stim_input in kernel.input_names and kernel.input_has_default[kernel.input_names.index(stim_input)]:
+        print(f"note: the stimulus {stim_input} follows --firing-times ({', '.join(f'{t:g}' for t in firing)} ms); "
+              "the model's own equation for it (its own stimulus protocol) is not used in the fibre")
     print(f"{result.model}: {len(result.x)} nodes, dx = {args.dx} mm, dt = {args.dt} ms, {args.split} splitting, "
           f"{args.reaction} reaction, the pulse in the {args.stimulus_step} step"
           + (", adaptive steps" if args.adaptive else ""))
@@ -532,6 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="forward sensitivity to this parameter (or a state's initial value), on CVODES; repeatable; "
                         "saved in --save out.npz")
     _roles(s)
+    _settable(s)
     s.set_defaults(func=_cmd_simulate_cell)
 
     s = sub.add_parser("simulate-fibre", help="simulate one fibre (1D bidomain, operator splitting)")
@@ -555,12 +608,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dt-record", type=_number("positive"), default=0.1, help="ms between recorded V, phi_e (default 0.1)")
     s.add_argument("--stimulus-current", type=_number("positive"), default=8000.0,
                    help="uA/mm^3 at the stimulated node (default 8000, the thesis')")
+    s.add_argument("--am", type=_number("positive"), default=None, metavar="PER_MM",
+                   help="surface-to-volume ratio A_m in 1/mm (default: the thesis' skeletal muscle, 50)")
+    s.add_argument("--sigma-i", type=_number("positive"), default=None, metavar="MS_PER_MM",
+                   help="intracellular conductivity in mS/mm (default: the thesis', 0.893)")
+    s.add_argument("--sigma-e", type=_number("positive"), default=None, metavar="MS_PER_MM",
+                   help="extracellular conductivity in mS/mm (default: the thesis', 0.67)")
     s.add_argument("--capacitance", type=_number("positive"), default=None, metavar="UF_PER_CM2",
                    help="specific membrane capacitance, for a model whose stimulus is a current per capacitance "
                         "(A/F) and that declares no capacitance per area")
     s.add_argument("--save", default=None, metavar="NPZ")
     s.add_argument("--plot", default=None, metavar="PNG")
     _roles(s)
+    _settable(s)
     s.set_defaults(func=_cmd_simulate_fibre)
 
     s = sub.add_parser("build-muscle", help="mesh, mechanical fibres and motor units from a TOML configuration")
@@ -610,6 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-iterations", type=_number("positive", integer=True), default=50)
     s.add_argument("--save", default=None, metavar="TOML", help="write the fitted values as a parameter file")
     _roles(s)
+    _settable(s)
     s.set_defaults(func=_cmd_fit)
 
     s = sub.add_parser("compare-force", help="R^2 of each trace's 6th-order fit and their RMS difference")
