@@ -261,7 +261,10 @@ def test_ctrl_c_ends_a_command_with_one_line_and_status_130(tmp_path):
 
     proc = subprocess.Popen([sys.executable, "-m", "myoforge", "simulate-cell", "shorten_fast", "--duration",
                              "1000000", "--protocol", "pulses:150,0.5,10,0,100000", "--backend", "lsoda"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            # as at a terminal: a runner started in the background (nohup, CI) may ignore SIGINT,
+                            # and a child inherits that, so Python would install no KeyboardInterrupt handler
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(4.0)  # the import and the start of the integration
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
