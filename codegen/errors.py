@@ -99,3 +99,12 @@ class CacheError(CodegenError):
     read-only cache still serves the models it holds; to build new ones, point ``MYOFORGE_CACHE_DIR`` to a
     writable folder.
     """
+
+
+class MissingRoleError(CodegenError):
+    """A role that the caller needs (the fibre's voltage and stimulus, the muscle's crossbridges) is not
+    declared for the model, found before its kernels are compiled.
+
+    Likely causes: no ``--role ROLE=component/variable`` (``roles={...}``), no ``[roles]`` table in the
+    parameter file and no oxmeta annotation in the file; the message lists the candidates.
+    """

@@ -183,7 +183,7 @@ def lift_file(path, inputs=(), parameters=(), outputs=(), strict: bool = False, 
 
 def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None = None,
              passes=DEFAULT_PASSES, strict: bool = False, parameter_file=None,
-             missing_values: str = "refuse", roles=None) -> GeneratedSources:
+             missing_values: str = "refuse", roles=None, require_roles=()) -> GeneratedSources:
     """Run stages 1-4 on ``path`` and return the printed sources.
 
     ``strict`` turns the lenient repairs off (:mod:`.repair`); ``parameter_file``
@@ -214,6 +214,7 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     ir = lift_model(analysed, inputs, _as_list(parameters), _as_list(outputs),
                     roles=role_sources(roles, parameter_file))
     timings["lift"] = time.perf_counter() - t0
+    check_required_roles(path, ir.roles, ir.role_candidates, require_roles)  # before the passes and the C
     ir = run_passes(ir, tuple(passes), timings)
     mod = module_name or module_name_for(Path(path).stem)
     prefix = "mf_" + mod
@@ -234,6 +235,22 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     for stage, seconds in timings.items():
         log.info("%s: %.3f s", stage, seconds)
     return src
+
+
+def check_required_roles(path, roles: dict, candidates: dict, required) -> None:
+    """Raise :class:`MissingRoleError` for the first of ``required`` that ``roles`` lacks, with its candidates."""
+    from .errors import MissingRoleError
+
+    for role in required:
+        if role in roles:
+            continue
+        found = candidates.get(role) or []
+        shown = ", ".join(f"{c[0]} [{c[1]}]" for c in found[:12]) + (f" and {len(found) - 12} more" if len(found) > 12 else "")
+        raise MissingRoleError(
+            f"{path}: the model declares no '{role}' role, which the run needs; declare it with --role "
+            f"{role}=component/variable (roles={{'{role}': ...}} in compile_model, a [roles] table in the parameter "
+            f"file, or [murf] fast_roles/slow_roles in a muscle configuration)"
+            + (f"; candidates (units that convert): {shown}" if shown else "; no variable has units that convert"))
 
 
 def wrapper_for(module_name: str, file_name: str) -> str:
@@ -312,11 +329,13 @@ def model_files(path) -> list[Path]:
 
 
 def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PASSES, strict: bool = False,
-                  parameter_file=None, missing_values: str = "refuse", roles=None):
+                  parameter_file=None, missing_values: str = "refuse", roles=None, require_roles=()):
     """Generate, compile (through the cache) and import the kernels of a CellML model.
 
     Returns the imported extension module (see :mod:`.printers.cython` for its
-    API).  A cache hit costs a hash of the files and an import.
+    API).  A cache hit costs a hash of the files and an import.  ``require_roles``: roles the caller
+    needs (e.g. ``("voltage", "stimulus")`` for a fibre); one that is not declared raises
+    :class:`.errors.MissingRoleError` as soon as the model is lifted, before the passes and the C compile.
     """
     path = Path(path)
     if not path.exists():
@@ -331,7 +350,7 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
     def write_kernels(folder):
         def run():
             return generate(path, inputs, parameters, outputs, module_name, passes, strict, parameter_file,
-                            missing_values, roles)
+                            missing_values, roles, require_roles)
 
         src = generate_in_child(run)
         if src is None:  # the child could not: here, with the crash guard, for the ordinary result or error
@@ -346,6 +365,7 @@ def compile_model(path, inputs=(), parameters=(), outputs=(), passes=DEFAULT_PAS
     # the wrapper is cythonized while the kernels are generated
     module = build.build_cached(key, module_name, write_kernels, lambda: wrapper_for(module_name, path.name))
     _warn_replaced_values(module)
+    check_required_roles(path, getattr(module, "ROLES", {}), getattr(module, "ROLE_CANDIDATES", {}), require_roles)
     return module
 
 

@@ -56,7 +56,7 @@ def load_module_file(path):
     return module
 
 
-def compile_in_child(cellml, roles=None, parameter_file=None, where: str = "") -> str:
+def compile_in_child(cellml, roles=None, parameter_file=None, where: str = "", require_roles=()) -> str:
     """Compile a CellML file through the code generator's cache in a child process; returns the module file.
 
     The runtime process itself then never imports the code generator (nor sympy, nor libcellml): the
@@ -69,11 +69,23 @@ def compile_in_child(cellml, roles=None, parameter_file=None, where: str = "") -
         cmd += ["--role", f"{role}={name}"]
     if parameter_file:
         cmd += ["--parameter-file", str(parameter_file)]
+    for role in require_roles:  # a missing one is refused before the C compile
+        cmd += ["--require-role", role]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         message = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
+        import re
+
+        missing = re.search(r"declares no '(\w+)' role", message)
+        if missing:  # refused before the C compile (compile --require-role): the runtime's role error
+            raise ModelRoleError(f"{where}{': ' if where else ''}{cellml}", missing.group(1),
+                                 notes=[message.removeprefix("myoforge: error: ")])
         raise ModelNotFoundError(f"{where}{': ' if where else ''}compiling {cellml} failed: {message}")
     return proc.stdout.strip().splitlines()[-1]
+
+
+# variable names read as a membrane potential, best first (display only: Kernel.membrane_potential_choice)
+_MEMBRANE_NAMES = ("v", "vm", "v_m", "membrane_potential", "e_m", "em", "vs", "v_s", "v_sarc", "vsl", "v_sl")
 
 
 class Kernel:
@@ -144,13 +156,36 @@ class Kernel:
         raise ModelRoleError(self.name, role, self.role_candidates.get(role), needed_for, self.role_notes)
 
     def membrane_potential(self) -> str | None:
-        """The state to show first: the voltage role, else the only state in units of voltage, else None.
+        """The state to show first: the voltage role, else the only state in units of voltage, else the one
+        of several whose name reads as a membrane potential (:meth:`membrane_potential_choice`), else None.
 
         For display only (plots, summaries); a simulation that couples to the voltage needs the role."""
+        return self.membrane_potential_choice()[0]
+
+    def membrane_potential_choice(self) -> tuple[str | None, str]:
+        """(the state to show first, why it was chosen: '' for the declared role or the only candidate).
+
+        Without a voltage role (declared, or from the file's oxmeta annotation), among the states in units
+        of voltage the first whose variable is named as a membrane potential (V, Vm, V_m, membrane_potential,
+        then vS / V_s for the sarcolemma of skeletal-muscle models) is preferred over the first in the file,
+        e.g. Shorten's vS over the T-tubule's vT; the reason says how to choose another."""
         if "voltage" in self.roles:
-            return self.roles["voltage"]["name"]
-        candidates = self.role_candidates.get("voltage", [])
-        return candidates[0][0] if len(candidates) == 1 else None
+            return self.roles["voltage"]["name"], ""
+        states = [n for n, _ in self.role_candidates.get("voltage", []) if n in self.state_names]
+        if not states:
+            return None, ""
+        if len(states) == 1:
+            return states[0], ""
+
+        def rank(name):
+            var = name.rsplit("/", 1)[-1].lower()
+            return _MEMBRANE_NAMES.index(var) if var in _MEMBRANE_NAMES else len(_MEMBRANE_NAMES)
+
+        best = min(states, key=rank)
+        how = "by its name" if rank(best) < len(_MEMBRANE_NAMES) else "the first in the file"
+        others = ", ".join(n for n in states if n != best)
+        return best, (f"{best} shown as the membrane potential ({how}; also in units of voltage: {others}); choose with "
+                      "--role voltage=C/V or --plot-states")
 
     def initial_state(self, overrides: dict | None = None) -> np.ndarray:
         y = self.module.initial_state()

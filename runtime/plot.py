@@ -13,10 +13,17 @@ def plot_cell(result, path, variables=None, title=None):
     import numpy as np
 
     k = result.kernel
+    why = ""
     if variables is None:
-        variables = [k.membrane_potential() or k.state_names[0]]
+        chosen, why = k.membrane_potential_choice()
+        variables = [chosen or k.state_names[0]]
         if "crossbridge_a2" in k.roles:
             variables.append(k.roles["crossbridge_a2"]["name"])
+        else:  # no role: a state named A_2 (Razumova's crossbridges) is shown too, and said so
+            a2 = [n for n in k.state_names if n.rsplit("/", 1)[-1].lower() in ("a_2", "a2")]
+            if len(a2) == 1:
+                variables.append(a2[0])
+                why = (why + "; " if why else "") + f"{a2[0]} shown by its name (declare --role crossbridge_a2=C/V)"
     for name in variables:
         result[name]  # an unknown name fails here, naming the alternatives, before a figure is made
     fig, axes = plt.subplots(len(variables), 1, sharex=True, figsize=(8, 2.6 * len(variables)), squeeze=False)
@@ -36,7 +43,9 @@ def plot_cell(result, path, variables=None, title=None):
         ax.legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel(f"time [{_units(result.units(k.voi_name))}]")
     fig.suptitle(title or k.name)
-    fig.tight_layout()
+    if why:  # which of several potentials is shown, and how to choose another
+        fig.text(0.5, 0.005, why, ha="center", va="bottom", fontsize=7, wrap=True)
+    fig.tight_layout(rect=(0, 0.06 / len(variables) if why else 0, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

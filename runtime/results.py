@@ -127,12 +127,15 @@ class CellResult(_ByName):
         else the first state) and its time."""
         k = self.kernel
         names = k.state_names or k.output_names
-        v = voltage or k.membrane_potential() or (names[0] if names else None)
+        chosen, why = (voltage, "") if voltage else k.membrane_potential_choice()
+        v = chosen or (names[0] if names else None)
         if v is None:
             line = f"{len(self.t)} output times, no states or outputs"
         else:
             i = int(np.argmax(self[v]))
             line = f"peak {v} = {self[v][i]:.4g} {self.units(v)} at t = {self.t[i]:.4g} {self.units(k.voi_name)}"
+            if why:
+                line += f" ({why})"
         if extra and extra in self.names():
             line += f"; max {extra} = {np.max(self[extra]):.4g} {self.units(extra)}"
         s = self.stats

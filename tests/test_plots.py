@@ -72,3 +72,30 @@ def test_a_long_component_name_stays_inside_the_cell_figure(tmp_path, monkeypatc
     label = ax.yaxis.label.get_window_extent()
     assert label.x0 >= 0 and label.x1 <= fig.bbox.x1 and label.y0 >= 0 and label.y1 <= fig.bbox.y1, label
     assert f"{long}/V" in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_without_roles_the_sarcolemma_potential_and_a2_are_shown_and_the_choice_is_said(tmp_path, monkeypatch,
+                                                                                        fresh_cache):
+    """A Shorten-derived file without roles used to be summarised and plotted by its T-tubule potential vT
+    (the first state in mV, peak -10 mV) with no crossbridge panel."""
+    import matplotlib.pyplot as plt
+    from conftest import compiled, shorten_with_two_more_states
+
+    from myoforge.runtime import Kernel, simulate
+    from myoforge.runtime.plot import plot_cell
+
+    k = Kernel(compiled(shorten_with_two_more_states(tmp_path)))
+    assert "voltage" not in k.roles
+    name, why = k.membrane_potential_choice()
+    assert name == "wal_environment/vS" and "wal_environment/vT" in why and "--role voltage=C/V" in why
+    r = simulate(k, 10.0)
+    line = r.summary()
+    assert line.startswith("peak wal_environment/vS = ") and "--role voltage" in line
+    assert max(r["wal_environment/vS"]) > 20.0  # the sarcolemma's AP, not vT's -10 mV
+    figures = []
+    monkeypatch.setattr(plt, "close", lambda fig=None: figures.append(fig))
+    plot_cell(r, tmp_path / "cell.png")
+    fig = figures[-1]
+    shown = [ax.get_legend().get_texts()[0].get_text() for ax in fig.axes]
+    assert shown == ["wal_environment/vS", "razumova/A_2"]
+    assert any("--role voltage=C/V" in t.get_text() for t in fig.texts)
