@@ -418,8 +418,12 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
             # ODEPACK does not check for NaN: report the last output where the solution was finite
             k_bad = int(np.argmin(finite))
             last_seen = first_bad if first_bad else [float(times[k_bad - 1]), sol[k_bad - 1]]
-            _raise_failure(kernel, f"the solution became non-finite (NaN or inf) between t = "
-                           f"{times[k_bad - 1]:.6g} and {times[k_bad]:.6g}", float(last_seen[0]), last_seen, p, u)
+            # the outputs are interpolated from LSODA's steps, so a step past the failure spoils outputs before it:
+            # the time of the first non-finite rate is where the model failed
+            where = f"; the rates were first non-finite at t = {first_bad[0]:.10g}" if first_bad else ""
+            _raise_failure(kernel, f"the solution became non-finite (NaN or inf) between the outputs at t = "
+                           f"{times[k_bad - 1]:.6g} and {times[k_bad]:.6g}{where}", float(last_seen[0]), last_seen,
+                           p, u)
         if not ok:
             # tcur holds the time reached at each output; before the first output it is 0: the last time
             # the right-hand side was evaluated is where the integrator really was

@@ -173,6 +173,10 @@ def fit(kernel, target: Target | Mapping, parameters, *, initial: Mapping | None
     x0 = np.clip(x0, np.nextafter(np.array(lo), np.inf), np.nextafter(np.array(hi), -np.inf))
 
     times = target.times()
+    n_values = sum(len(values) for _, values in target.traces.values())
+    if n_values <= len(names) or len(np.unique(times)) < 2:
+        raise FitError(f"the target has {n_values} value(s) at {len(np.unique(times))} time(s): too few to determine "
+                       f"{len(names)} parameter(s) (it needs more values than parameters, at two times or more)")
     if times[0] < t0:
         raise FitError(f"the target starts at t = {times[0]:g}, before t0 = {t0:g}")
     t_stop = float(times[-1]) if t_end is None else float(t_end)
@@ -187,7 +191,9 @@ def fit(kernel, target: Target | Mapping, parameters, *, initial: Mapping | None
     for v, d in data.items():
         s = float((scales or {}).get(v, np.ptp(d) if len(d) > 1 else abs(d[0])))
         if not (np.isfinite(s) and s > 0):
-            raise FitError(f"the residual scale of '{v}' must be positive; give scales={{'{v}': ...}}")
+            raise FitError(f"the target '{v}' is constant, so it has no range to scale its residual by: give its "
+                           f"scale (scales={{'{v}': ...}} in Python), or leave it out of the fit (--fit-variable on "
+                           "the command line names the traces to fit)")
         scale[v] = s
     stream = stream or sys.stderr
     state = {"x": None, "result": None, "evals": 0, "iteration": 0}

@@ -22,13 +22,22 @@ def checked_target(path, suffixes=(".npz",), what: str = "--save") -> Path:
         raise ValueError(f"{what} {path}: the file name must end in {' or '.join(suffixes)} (it decides the format)")
     if not path.parent.is_dir():
         raise ValueError(f"{what} {path}: the folder {path.parent} does not exist")
+    try:  # writable? (tried, not asked: os.access says yes to root on a read-only file system)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: the folder {path.parent} cannot be written ({exc.strerror})") from None
     return path
 
 
 def atomic_write(path, write, text: bool = False) -> Path:
     """Call ``write(f)`` on a temporary file beside ``path``, then rename it to ``path``; returns ``path``."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot write {path} ({exc.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as raw:
             if text:

@@ -205,6 +205,9 @@ class Mechanics:
         self.mesh = mesh
         self.material = material
         self.backend = backend
+        bad_nodes = np.flatnonzero(~np.isfinite(np.asarray(mesh.nodes, dtype=float)).all(axis=1))
+        if bad_nodes.size:
+            raise ValueError(f"mesh node(s) {', '.join(map(str, bad_nodes[:10]))} have non-finite coordinates")
         pts, w = gauss_points()
         self.N2, dN2 = tensor_basis(pts, 2)
         self.N1, _ = tensor_basis(pts, 1)
@@ -221,14 +224,17 @@ class Mechanics:
         ne, nq = det.shape
         self.points = np.einsum("qa,eaI->eqI", self.N2, Xe)  # reference positions of the Gauss points
         if isinstance(fibre, str) and fibre == "xi1":
-            d = Jac[..., 0]
-            self.a0 = d / np.linalg.norm(d, axis=-1, keepdims=True)
+            a = Jac[..., 0]
         elif callable(fibre):
             a = np.asarray(fibre(self.points.reshape(-1, 3)), dtype=float).reshape(ne, nq, 3)
-            self.a0 = a / np.linalg.norm(a, axis=-1, keepdims=True)
         else:
             a = np.broadcast_to(np.asarray(fibre, dtype=float), (ne, nq, 3))
-            self.a0 = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        length = np.linalg.norm(a, axis=-1, keepdims=True)
+        if not (np.isfinite(length).all() and (length > 0).all()):
+            bad = int(np.argmax(~(np.isfinite(length) & (length > 0)).reshape(ne, -1).all(axis=1)))
+            raise ValueError(f"the fibre direction is zero or not finite in element {bad} (a zero-length fibre "
+                             "direction has no stress to carry)")
+        self.a0 = a / length
         self.A1 = np.zeros((ne, nq))
         self.A2 = np.zeros((ne, nq))
         self.n_u = 3 * mesh.n_nodes
@@ -297,6 +303,8 @@ class Mechanics:
         """A pressure ``value`` [MPa] on element faces (from :meth:`faces_where`), acting on the deformed
         surface against its outward normal (positive pushes into the body; eq. 3.53 with t = -p n).
         It is a follower load, with its tangent; ramped with the load steps."""
+        if not np.isfinite(value):
+            raise ValueError(f"a surface pressure must be finite, got {value!r}")
         elements, fids = faces
         g, gw = GAUSS3_X, GAUSS3_W
         for f in np.unique(fids):
@@ -466,8 +474,13 @@ class Mechanics:
                                                f"(|R| = {rn:.3e} after {it} iterations)")
                     t0 = _time.perf_counter()
                     Kff = sps.csc_matrix((K.data[take], block.indices, block.indptr), shape=block.shape)
-                    dx = splu(Kff, permc_spec="COLAMD", diag_pivot_thresh=0.1,
-                              options={"SymmetricMode": True}).solve(-R)
+                    try:
+                        dx = splu(Kff, permc_spec="COLAMD", diag_pivot_thresh=0.1,
+                                  options={"SymmetricMode": True}).solve(-R)
+                    except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
+                        raise IntegrationError(f"the tangent of load step {step} is singular at Newton iteration {it} "
+                                               f"({exc}): the body is not held against a rigid motion, or a part "
+                                               "of the mesh carries no stiffness") from None
                     stats["solve_seconds"] += _time.perf_counter() - t0
                     # backtracking: the first step length that reduces |R| (the residual and tangent there are
                     # the next iteration's, so a full step costs one assembly)
@@ -520,7 +533,7 @@ class Mechanics:
             self.set_activation(A1, A2)
             try:
                 sol_i = self.solve(fixed, u0=u, p0=p, load_steps=load_steps, activation_ramp=False, **options)
-            except IntegrationError as exc:
+            except (IntegrationError, ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
                 raise SeriesError(f"step {i} of {len(activations)} of the quasi-static series failed ({exc}); "
                                   f"the {i} steps before it are in .forces and .solution", np.array(forces), sol,
                                   i) from exc

@@ -316,3 +316,18 @@ def test_lsoda_checks_the_rates_only_when_a_segment_fails(monkeypatch):
     r = simulate(Kernel("shorten_fast"), 100.0, backend="lsoda")
     assert r.stats["rhs_evaluations"] > 1000
     assert len(calls) < 100 + 2 * r.stats["segments"], (len(calls), r.stats["rhs_evaluations"])
+
+
+def test_lsoda_names_the_time_the_rates_failed_not_only_the_spoilt_outputs(tmp_path):
+    """x' = sqrt(1 - t) is NaN past t = 1: LSODA's outputs are interpolated from a step beyond it, so the
+    outputs turn NaN before t = 1 ('between t = 0.9964 and 0.9965'); the message now gives the first time
+    the rates were non-finite."""
+    from conftest import compiled
+
+    f = tmp_path / "sqrt_end.cellml"
+    f.write_text(SINGULAR_AT_ZERO.replace('name="singular"', 'name="sqrt_end"').replace(
+        '<apply><divide/><cn cellml:units="dimensionless">1</cn><ci>t</ci></apply>',
+        '<apply><root/><apply><minus/><cn cellml:units="dimensionless">1</cn><ci>t</ci></apply></apply>'))
+    with pytest.raises(IntegrationError, match=r"rates were first non-finite at t = 1\.000") as info:
+        simulate(Kernel(compiled(f)), 2.0, dt_out=1e-4, backend="lsoda")
+    assert 1.0 <= info.value.t < 1.01

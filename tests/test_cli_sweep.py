@@ -149,6 +149,29 @@ def test_a_failed_series_step_returns_the_steps_before_it(monkeypatch):
     with pytest.raises(SeriesError) as info:
         mech.quasi_static_series(acts, fixed, right)
     assert info.value.step == 2 and info.value.forces.shape == (2, 3) and info.value.solution is not None
+    # a non-finite activation (a ValueError) at step 2 used to lose the two solved steps too
+    monkeypatch.setattr(Mechanics, "solve", real)
+    acts[2] = (mech.A1 * 0, mech.A2 * np.nan)
+    with pytest.raises(SeriesError, match="step 2 of 3") as info:
+        mech.quasi_static_series(acts, fixed, right)
+    assert info.value.forces.shape == (2, 3)
+
+
+def test_a_singular_tangent_is_named_not_superlus_message(monkeypatch):
+    """SuperLU's 'Factor is exactly singular' (a RuntimeError out of the solve) is reported as a singular
+    tangent, an IntegrationError that says what to check."""
+    import myoforge.runtime.mechanics as mechanics
+    from myoforge.runtime.errors import IntegrationError
+    from myoforge.runtime.mechanics import Mechanics, MuscleMaterial, box_mesh
+
+    def singular(*args, **kwargs):
+        raise RuntimeError("Factor is exactly singular")
+
+    mech = Mechanics(box_mesh(shape=(1, 1, 1)), MuscleMaterial(c1=0.02, c2=0.03, A2_max=1.0))
+    right = mech.nodes_where(lambda X: X[:, 0] > 1 - 1e-12)
+    monkeypatch.setattr(mechanics, "splu", singular)
+    with pytest.raises(IntegrationError, match="tangent of load step 1 is singular.*rigid motion"):
+        mech.solve([(right, c, 0.1 * (c == 0)) for c in range(3)])
 
 
 def test_a_nan_in_a_parameter_file_is_refused_naming_the_entry(tmp_path):
@@ -360,3 +383,55 @@ def test_a_parameter_file_that_replaces_a_models_value_says_so_on_every_load(tmp
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         compile_model(HH, parameter_file=plain)
+
+
+def test_a_missing_fibre_role_is_refused_before_the_c_compile(tmp_path, capsys, monkeypatch):
+    """A fibre on a CellML file without the voltage and stimulus roles used to compile for 9 s (58 states)
+    and only then fail: the roles are checked as soon as the model is lifted, and nothing is compiled."""
+    from conftest import shorten_with_two_more_states
+
+    from myoforge.cli import main
+    from myoforge.codegen import build
+
+    monkeypatch.setenv("MYOFORGE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("MYOFORGE_NO_CRASH_GUARD", "1")  # one generation, in this process
+    build._loaded.clear()
+
+    def compiled(*args, **kwargs):
+        raise AssertionError("the C compile ran")
+
+    monkeypatch.setattr(build, "compile_extension", compiled)
+    model = shorten_with_two_more_states(tmp_path)
+    assert main(["simulate-fibre", "--model", str(model), "--duration", "1", "--length", "2", "--dx", "0.125"]) == 2
+    err = capsys.readouterr().err
+    assert "declares no 'voltage' role" in err and "wal_environment/vS [millivolt]" in err
+    assert not list((tmp_path / "cache").glob("*/*.so"))
+
+
+def test_save_into_a_folder_that_cannot_be_written_is_refused_before_the_run(tmp_path, capsys, monkeypatch):
+    """--save into an unwritable folder ran the whole simulation and then named the hidden .part file."""
+    import errno
+    import tempfile
+
+    from myoforge.cli import main
+    from myoforge.runtime import cell
+
+    real = tempfile.mkstemp
+
+    def read_only(*args, dir=None, **kwargs):
+        if dir is not None and str(dir).startswith(str(tmp_path)):
+            raise OSError(errno.EROFS, "Read-only file system")
+        return real(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(tempfile, "mkstemp", read_only)
+    ran = []
+    monkeypatch.setattr(cell, "_integrate_lsoda", lambda *a, **k: ran.append(1))
+    monkeypatch.setattr(cell, "_integrate_cvode", lambda *a, **k: ran.append(1))
+    assert main(["simulate-cell", "shorten_fast", "--duration", "5", "--save", str(tmp_path / "out.npz")]) == 2
+    err = capsys.readouterr().err
+    assert f"--save {tmp_path / 'out.npz'}: the folder {tmp_path} cannot be written (Read-only file system)" in err
+    assert not ran
+    from myoforge.runtime.io import atomic_write
+
+    with pytest.raises(OSError, match=r"cannot write .*out.csv \(Read-only file system\)"):
+        atomic_write(tmp_path / "out.csv", lambda f: f.write(b"x"))

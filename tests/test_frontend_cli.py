@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from myoforge.codegen import CellMLError
@@ -218,3 +219,51 @@ def test_merged_math_analyses_to_the_same_code(monkeypatch):
     n_apart, apart = generated()
     assert (n_merged, n_apart) == (1, 8)
     assert merged == apart and "computeRates" in merged
+
+
+def _nested(n: int, deep: bool) -> str:
+    """A CellML 1.1 model of n components: c0 holds x' = -x; each other one computes y = 2 x from the x it
+    receives, through a chain of n levels of encapsulation (deep) or as n - 1 children of c0 (wide)."""
+    comps, conns = [], []
+    for i in range(n):
+        if i == 0:
+            body = ('<variable name="t" units="dimensionless" public_interface="out" private_interface="out"/>'
+                    '<variable name="x" units="dimensionless" initial_value="1" private_interface="out"/>'
+                    '<math xmlns="http://www.w3.org/1998/Math/MathML"><apply><eq/><apply><diff/><bvar><ci>t</ci>'
+                    '</bvar><ci>x</ci></apply><apply><minus/><ci>x</ci></apply></apply></math>')
+        else:
+            body = ('<variable name="t" units="dimensionless" public_interface="in" private_interface="out"/>'
+                    '<variable name="x" units="dimensionless" public_interface="in" private_interface="out"/>'
+                    '<variable name="y" units="dimensionless"/>'
+                    '<math xmlns="http://www.w3.org/1998/Math/MathML"><apply><eq/><ci>y</ci><apply><times/>'
+                    '<cn cellml:units="dimensionless">2</cn><ci>x</ci></apply></apply></math>')
+        comps.append(f'<component name="c{i}">{body}</component>')
+        if i:
+            parent = f"c{i - 1}" if deep else "c0"
+            conns.append(f'<connection><map_components component_1="{parent}" component_2="c{i}"/>'
+                         '<map_variables variable_1="t" variable_2="t"/><map_variables variable_1="x" variable_2="x"/>'
+                         '</connection>')
+    if deep:
+        tree = "".join(f'<component_ref component="c{i}">' for i in range(n)) + "</component_ref>" * n
+    else:
+        tree = ('<component_ref component="c0">' + "".join(f'<component_ref component="c{i}"/>' for i in range(1, n))
+                + "</component_ref>")
+    return ('<?xml version="1.0"?><model xmlns="http://www.cellml.org/cellml/1.1#" '
+            'xmlns:cellml="http://www.cellml.org/cellml/1.1#" name="nested">' + "".join(comps)
+            + f'<group><relationship_ref relationship="encapsulation"/>{tree}</group>' + "".join(conns) + "</model>")
+
+
+@pytest.mark.parametrize("deep", [True, False], ids=["50 deep", "50 wide"])
+def test_fifty_nested_components_build_and_pass_the_value_through_every_level(tmp_path, deep):
+    """The hostile-input campaign's 50-deep and 50-wide component trees (330 s and 3.5 GB, and no answer in
+    400 s, in its report); built this way they take seconds, and every level sees the same x."""
+    from conftest import compiled
+
+    from myoforge.runtime import Kernel, simulate
+
+    f = tmp_path / "nested.cellml"
+    f.write_text(_nested(50, deep))
+    k = Kernel(compiled(f, outputs=["c49/y", "c1/y"]))
+    r = simulate(k, 1.0, rtol=1e-10, atol=1e-12)
+    assert r["c49/y"][-1] == pytest.approx(2.0 * np.exp(-1.0), rel=1e-7)
+    assert np.array_equal(r["c49/y"], r["c1/y"])

@@ -451,3 +451,19 @@ def test_the_configurations_newton_tolerance_is_bounded(tmp_path):
         p.write_text(f"[mechanics]\ntol = {tol}\n")
         with pytest.raises(ConfigError, match=r"\[mechanics\] tol: must be at most 1e-06"):
             load_configuration(p)
+
+
+def test_a_nan_node_a_zero_fibre_or_a_nan_pressure_is_refused_naming_it():
+    """These ended in SuperLU's 'Factor is exactly singular' instead of naming the input."""
+    mesh = box_mesh(shape=(1, 1, 1))
+    nodes = mesh.nodes.copy()
+    nodes[5, 1] = np.nan
+    from dataclasses import replace
+
+    with pytest.raises(ValueError, match=r"mesh node\(s\) 5 have non-finite coordinates"):
+        Mechanics(replace(mesh, nodes=nodes), MAT)
+    with pytest.raises(ValueError, match="fibre direction is zero or not finite in element 0"):
+        Mechanics(mesh, MAT, fibre=(0.0, 0.0, 0.0))
+    m = Mechanics(mesh, MAT, fibre=(1, 0, 0))
+    with pytest.raises(ValueError, match="surface pressure must be finite"):
+        m.add_surface_pressure(m.faces_where(lambda X: X[:, 0] > 1 - 1e-9), float("nan"))

@@ -533,3 +533,32 @@ def test_weighting_percentage_takes_the_nearest_whole_units(percent, expected):
 def _prefixes(sizes, rng):
     order = rng.permutation(np.arange(len(sizes)))
     return [order[:k] for k in range(len(sizes) + 1)]
+
+
+def test_the_docs_quote_the_5_2_1_structure_the_code_builds():
+    """docs/whole_muscle.md said 1,156 grid points, fibres of 63-68 mm and 70 % slow for the 5.2.1 case, where
+    build-muscle gives 4,318, 28-68 mm (mean 54.3) and 74.8 %: the sentence is now the code's own summary,
+    and this test fails when the two drift apart (update the docs with the phrase it prints)."""
+    from myoforge.runtime.muscle.report import structure_summary
+    from myoforge.runtime.muscle.run import load_configuration
+
+    mcfg, _, _ = load_configuration(ROOT / "docs" / "muscle_ta_5_2_1.toml")
+    phrase = structure_summary(build_muscle(mcfg))
+    doc = " ".join((ROOT / "docs" / "whole_muscle.md").read_text().split())
+    assert phrase in doc, f"docs/whole_muscle.md should quote: {phrase}"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("mesh = 5\n", r"\[mesh\]: must be a table"),
+    ("fibres = 5\n", r"\[fibres\]: must be a table"),
+    ("motor_units = 5\n", r"\[motor_units\]: must be a table"),
+    ("[motor_units.slow_weighting]\npercent = 50.0\ncentre = [nan, 0.0, 0.0]\n",
+     r"\[motor_units.slow_weighting\] centre: must be"),
+    ("[motor_units]\nseed = -1\n", r"\[motor_units\] seed: must be >= 0"),
+])
+def test_a_structure_table_of_the_wrong_kind_is_refused_naming_it(tmp_path, text, message):
+    """These gave a TypeError or AttributeError traceback (a NaN centre was taken as given)."""
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        MuscleConfig.from_toml(p)

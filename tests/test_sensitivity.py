@@ -298,3 +298,32 @@ def test_simulate_cell_saves_sensitivities(tmp_path, capsys):
     r = simulate(Kernel("shorten_fast"), 5.0, dt_out=5.0 / 20000, sensitivities=[G + "g_K_bar"])
     assert saved.sensitivity_names == (G + "g_K_bar",)
     assert np.array_equal(saved.sensitivity("razumova/A_2", G + "g_K_bar"), r.sensitivity("razumova/A_2", G + "g_K_bar"))
+
+
+def test_fit_takes_simulate_cells_own_csv_and_refuses_what_cannot_determine_it(tmp_path, capsys):
+    """The default fit (every column) failed on simulate-cell --save's own CSV, whose input column (I_HH) is
+    neither a state nor an output; a one-row target 'succeeded'; the constant-trace message named only the
+    Python API."""
+    from myoforge.cli import main
+    from myoforge.runtime.fit import FitError, Target, fit
+
+    csv_path = tmp_path / "shorten.csv"
+    assert main(["simulate-cell", "shorten_fast", "--duration", "10", "--dt-out", "0.05", "--save",
+                 str(csv_path)]) == 0
+    capsys.readouterr()
+    assert main(["fit", "shorten_fast", "--target", str(csv_path), "--parameter", "wal_environment/g_K_bar",
+                 "--set", "wal_environment/g_K_bar=50"]) == 0
+    out = capsys.readouterr().out
+    assert "not fitted (inputs of the model): wal_environment/I_HH" in out
+    from myoforge.runtime import Kernel
+
+    k = Kernel("shorten_fast")
+    default = k.parameters()[k.parameter_index("wal_environment/g_K_bar")]
+    fitted = float(out.split("wal_environment/g_K_bar = ")[1].split()[0])
+    assert fitted == pytest.approx(default, rel=1e-4)  # from 50 back to the value that made the trace
+    with pytest.raises(FitError, match="too few to determine 1 parameter"):
+        fit(k, Target({"wal_environment/vS": (np.array([5.0]), np.array([-80.0]))}), ["wal_environment/g_K_bar"],
+            progress=False)
+    with pytest.raises(FitError, match="constant.*--fit-variable"):
+        fit(k, Target({"wal_environment/vS": (np.array([1.0, 2.0, 3.0]), np.full(3, -80.0))}),
+            ["wal_environment/g_K_bar"], progress=False)

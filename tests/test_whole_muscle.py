@@ -316,6 +316,7 @@ def test_cli_run_folder_and_compare(tmp_path, capsys):
     ("[activation]\nmode = \"fes\"\n", r"\[protocol\] frequency_hz: FES"),
     ("[activation]\nCV = 2\n", r"\[activation\] CV: must lie in"),
     ("[activation]\nseed = 1.5\n", r"\[activation\] seed: must be an integer"),
+    ("[activation]\nseed = -1\n", r"\[activation\] seed: must be >= 0"),
     ("[mechanics]\nc1_MPa = -1\n", r"\[mechanics\] c1_MPa: must be > 0"),
     ("[murf]\nfast_model = \"nope\"\n", r"\[murf\] fast_model: no bundled model"),
     ("[murf]\nlengthmm = 3\n", r"\[murf\] lengthmm: unknown key"),

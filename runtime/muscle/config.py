@@ -116,6 +116,9 @@ class MuscleConfig:
         for k in data:
             if k not in known:
                 raise err(f"[{k}]", f"unknown table; expected one of {sorted(known)}")
+        for table in ("mesh", "fibres", "motor_units"):
+            if table in data and not isinstance(data[table], dict):
+                raise err(f"[{table}]", f"must be a table ([{table}] with keys under it), got {data[table]!r}")
         cfg = cls(source=source, base=Path(base) if base is not None else Path.cwd())
         mesh = dict(data.get("mesh", {"generator": "tibialis_anterior"}))
         if not isinstance(mesh, dict):
@@ -194,6 +197,8 @@ class MuscleConfig:
         cfg.method = mu.get("method", cfg.method)
         if cfg.count < 1:
             raise err("[motor_units] count", f"must be >= 1, got {cfg.count}")
+        if cfg.seed < 0:
+            raise err("[motor_units] seed", f"must be >= 0 (a seed of NumPy's random numbers), got {cfg.seed}")
         if not cfg.ratio >= 1:
             raise err("[motor_units] ratio", f"must be >= 1 (largest over smallest unit), got {cfg.ratio!r}")
         if not 0 <= cfg.slow_percent <= 100:
@@ -221,7 +226,8 @@ class MuscleConfig:
                 raise err(f"{where} centre", 'a weighting needs a centre: "proximal", "distal", "centre" or [x, y, z]')
             if c is not None and not (c in ("proximal", "distal", "centre") or
                                       (isinstance(c, list) and len(c) == 3 and
-                                       all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in c))):
+                                       all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                           for v in c))):
                 raise err(f"{where} centre", f'must be "proximal", "distal", "centre" or [x, y, z], got {c!r}')
             setattr(cfg, kind, dict(w))
         return cfg

@@ -148,6 +148,17 @@ def statistics(s: MuscleStructure) -> dict:
     return out
 
 
+def structure_summary(s: MuscleStructure) -> str:
+    """The structure in one phrase, as the docs quote it (a test checks the docs against it): units by
+    type, fibres, grid points and fibre lengths."""
+    mu, fb = s.units, s.fibres
+    slow = int(mu.slow.sum())
+    share = 100.0 * mu.sizes[mu.slow].sum() / mu.sizes.sum()
+    return (f"{len(mu)} units ({slow} slow, {len(mu) - slow} fast: {share:.1f} % of the fibres in the slow units), "
+            f"{len(fb)} fibres, {len(fb.x)} grid points, fibres {fb.length.min():.0f}-{fb.length.max():.0f} mm long "
+            f"(mean {fb.length.mean():.1f} mm)")
+
+
 def plot_motor_units(s: MuscleStructure, units, path):
     """Fig. 4.12-like: one panel per chosen motor unit (1-based numbers), the muscle seen from the
     side (along the line of action against the depth direction): the unit's fibres over all

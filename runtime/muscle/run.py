@@ -127,6 +127,8 @@ class SimulationConfig:
         for key in ("RR", "Ge", "MFR_first", "MFR_last", "PFR_first"):
             if key in a and not a[key] > 0:
                 raise err(f"[activation] {key}", f"must be > 0, got {a[key]!r}")
+        if "seed" in a and a["seed"] < 0:
+            raise err("[activation] seed", f"must be >= 0 (a seed of NumPy's random numbers), got {a['seed']!r}")
         if "CV" in a and not 0 <= a["CV"] < 1:
             raise err("[activation] CV", f"must lie in [0, 1), got {a['CV']!r}")
         for key in ("duration_ms", "t_phys_ms"):
@@ -276,7 +278,8 @@ class SimulationConfig:
         for kind in ("fast", "slow"):
             model = f.get(f"{kind}_model", f"shorten_{kind}")
             if model.endswith(".cellml"):  # compiled (through the cache) by the code generator, in a child
-                model = compile_in_child(model, f.get(f"{kind}_roles"), where=f"{self.source}: [murf] {kind}_model")
+                model = compile_in_child(model, f.get(f"{kind}_roles"), where=f"{self.source}: [murf] {kind}_model",
+                                         require_roles=("voltage", "stimulus", "crossbridge_a1", "crossbridge_a2"))
             models[kind] = model
         return MurfSettings(length=f.get("length_mm", 32.0), dx=f.get("dx_mm", 0.0625), dt=f.get("dt_ms", 0.01),
                             fast_model=models["fast"], slow_model=models["slow"], adaptive=f.get("adaptive", False),

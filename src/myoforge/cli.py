@@ -223,7 +223,7 @@ def _cmd_compile(args):
     model, inputs, parameters, outputs, roles = _model_and_options(args)
     t0 = time.perf_counter()
     mod = compile_model(model, inputs, parameters, outputs, strict=args.strict, missing_values=args.missing_values,
-                        parameter_file=args.parameter_file, roles=roles)
+                        parameter_file=args.parameter_file, roles=roles, require_roles=args.require_role)
     took = time.perf_counter() - t0
     print(mod.__file__)
     if args.timings:
@@ -251,7 +251,8 @@ def _role_args(args) -> list:
     return [("--role", table)] if table else []
 
 
-def _load_kernel(model: str, roles, strict=False, parameter_file=None, missing_values="refuse", model_roles=()):
+def _load_kernel(model: str, roles, strict=False, parameter_file=None, missing_values="refuse", model_roles=(),
+                 require_roles=()):
     from myoforge.runtime import Kernel, bundled_names
 
     if model in bundled_names() or not (model.endswith(".cellml") or Path(model).exists()):
@@ -267,7 +268,7 @@ def _load_kernel(model: str, roles, strict=False, parameter_file=None, missing_v
     from myoforge.codegen import compile_model
 
     return Kernel(compile_model(model, *roles, strict=strict, parameter_file=parameter_file,
-                                missing_values=missing_values, roles=model_roles))
+                                missing_values=missing_values, roles=model_roles, require_roles=require_roles))
 
 
 def _check_targets(args, save_suffixes):
@@ -362,6 +363,12 @@ def _cmd_fit(args):
     kernel = _load_kernel(args.model, (args.input, compiled, args.output), args.strict, args.parameter_file,
                           args.missing_values, _role_args(args))
     target = read_target_csv(args.target, args.fit_variable or None)
+    if not args.fit_variable:  # every column: the inputs of simulate-cell --save's own CSV are not fitted
+        inputs_seen = [v for v in target.traces if v in kernel.input_names]
+        for v in inputs_seen:
+            del target.traces[v]
+        if inputs_seen:
+            print(f"not fitted (inputs of the model): {', '.join(inputs_seen)}")
     inputs = {}
     if args.protocol and args.protocol != "builtin":
         if not kernel.input_names:
@@ -396,7 +403,8 @@ def _cmd_simulate_fibre(args):
     from myoforge.runtime.fibre import CellRoles
 
     kernel = _load_kernel(args.model, (args.input, _with_set(args.model, args.parameter, args.set), args.output),
-                          args.strict, args.parameter_file, args.missing_values, _role_args(args))
+                          args.strict, args.parameter_file, args.missing_values, _role_args(args),
+                          require_roles=("voltage", "stimulus"))  # refused before the C compile if missing
     values = _set_values(kernel, args.set, args.model)
     roles = CellRoles.for_kernel(kernel, capacitance_value=args.capacitance)
     stim = args.stimulus
@@ -559,6 +567,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("compile", help="build the kernels into the cache and print the module path")
     s.add_argument("model")
     _roles(s)
+    s.add_argument("--require-role", action="append", default=[], metavar="ROLE",
+                   help="refuse the model, before the C compile, if this role is not declared; repeatable")
     s.add_argument("--timings", action="store_true", help="print the seconds of each stage of the build on stderr")
     s.set_defaults(func=_cmd_compile)
 
