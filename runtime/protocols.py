@@ -217,3 +217,29 @@ class OpenPulseTrain(Protocol):
             k += 1
         return out
 
+
+def pulse_times(protocol: Protocol, t0: float, t1: float) -> tuple[np.ndarray, float]:
+    """(start times, width) of the pulses of ``protocol`` in [t0, t1): the stretches between its edges where
+    it is nonzero, joined where they touch.  For a fibre driven by a model's own stimulus protocol
+    (``simulate-fibre --own-stimulus``); pulses of different widths are refused (a fibre's pulses share one)."""
+    edges = sorted({float(t0), float(t1), *(e for e in protocol.edges(t0, t1) if t0 < e < t1)})
+    on = [protocol.value(0.5 * (a + b)) != 0.0 for a, b in zip(edges[:-1], edges[1:])]
+    starts, widths, k = [], [], 0
+    while k < len(on):
+        if not on[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < len(on) and on[j + 1]:
+            j += 1
+        starts.append(edges[k])
+        widths.append(edges[j + 1] - edges[k])
+        k = j + 1
+    if not starts:
+        raise ValueError(f"the model's own stimulus is never on between t = {t0:g} and {t1:g}")
+    full = widths[:-1] if edges[-1] == t1 and on[-1] and len(widths) > 1 else widths  # the last may be cut at t1
+    if max(full) - min(full) > 1e-9 * max(full):
+        raise ValueError(f"the model's own stimulus has pulses of different widths ({min(full):g} to {max(full):g}); "
+                         "a fibre's pulses share one width: give the times with --firing-times instead")
+    return np.array(starts), float(full[0])
+

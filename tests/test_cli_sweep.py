@@ -435,3 +435,27 @@ def test_save_into_a_folder_that_cannot_be_written_is_refused_before_the_run(tmp
 
     with pytest.raises(OSError, match=r"cannot write .*out.csv \(Read-only file system\)"):
         atomic_write(tmp_path / "out.csv", lambda f: f.write(b"x"))
+
+
+def test_own_stimulus_takes_the_models_pulse_times_in_a_fibre(tmp_path, capsys):
+    """HH's own stimulus (0.5 ms every 20 ms from 10 ms) gave one AP in a fibre, silently replaced by
+    --firing-times 0: --own-stimulus drives the fibre with the model's pulse times and width."""
+    from myoforge.cli import main
+    from myoforge.runtime.protocols import PulseTrain, pulse_times
+
+    starts, width = pulse_times(PulseTrain(40.0, 0.5, 20.0, 10.0, count=3), 0.0, 60.0)
+    assert list(starts) == [10.0, 30.0, 50.0] and width == 0.5
+    base = ["simulate-fibre", "--model", str(HH), "--role", "voltage=membrane/V", "--role",
+            "stimulus=stimulus/i_stim", "--role", "capacitance=membrane/Cm", "--duration", "60", "--length", "4",
+            "--dx", "0.1"]
+    aps = {}
+    for case, extra in (("firing-times 0", []), ("own", ["--own-stimulus"])):
+        out = tmp_path / f"{case}.npz"
+        assert main([*base, *extra, "--save", str(out)]) == 0
+        with np.load(out) as z:
+            v = z["V"][:, -1]  # the far end
+            aps[case] = int(((v[1:] > 0) & (v[:-1] <= 0)).sum())
+            if case == "own":
+                assert list(z["stimulus_times"]) == [10.0, 30.0, 50.0]
+    assert aps == {"firing-times 0": 1, "own": 3}
+    assert "the model's own stimulus: 3 pulse(s) of 0.5 ms from t = 10 ms" in capsys.readouterr().out

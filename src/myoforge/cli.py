@@ -413,19 +413,34 @@ def _cmd_simulate_fibre(args):
             raise ValueError(f"--stimulus must be end, centre or a node index, got {stim!r}")
         stim = int(stim)
     firing = args.firing_times
+    tissue = {k: v for k, v in (("Am", args.am), ("sigma_i", args.sigma_i), ("sigma_e", args.sigma_e)) if v is not None}
+    if args.own_stimulus:
+        from myoforge.runtime.cell import default_inputs
+        from myoforge.runtime.protocols import pulse_times
+
+        own = default_inputs(kernel, kernel.parameters(values or None)).get(roles.stimulus)
+        if own is None or not kernel.input_has_default[kernel.input_names.index(roles.stimulus)]:
+            raise ValueError(f"--own-stimulus: {kernel.name}'s stimulus {roles.stimulus} has no equation of its own "
+                             "in the model; give --firing-times")
+        firing, width = pulse_times(own, 0.0, args.duration)
+        firing = [float(t) for t in firing]
+        tissue["stimulus_duration"] = width
+        print(f"the model's own stimulus: {len(firing)} pulse(s) of {width:g} ms from t = {firing[0]:g} ms, each "
+              f"at --stimulus-current {args.stimulus_current:g} uA/mm^3 at the stimulated node")
     theta = {"implicit-euler": 1.0, "crank-nicolson": 0.5}[args.diffusion]
     result = simulate_fibre(kernel, args.duration, length=args.length, dx=args.dx, stimulus=stim,
                             firing_times=firing, dt=args.dt, splitting=args.split, theta=theta,
                             coupling=args.coupling, reaction=args.reaction, dt_record=args.dt_record,
                             progress=True, roles=roles, stimulus_current=args.stimulus_current,
                             stimulus_step=args.stimulus_step, adaptive=args.adaptive, cell_parameters=values or None,
-                            **{k: v for k, v in (("Am", args.am), ("sigma_i", args.sigma_i), ("sigma_e", args.sigma_e))
-                               if v is not None})
+                            **tissue)
     st = result.stats
     stim_input = roles.stimulus
-    if stim_input in kernel.input_names and kernel.input_has_default[kernel.input_names.index(stim_input)]:
+    if not args.own_stimulus and stim_input in kernel.input_names and \
+            kernel.input_has_default[kernel.input_names.index(stim_input)]:
         print(f"note: the stimulus {stim_input} follows --firing-times ({', '.join(f'{t:g}' for t in firing)} ms); "
-              "the model's own equation for it (its own stimulus protocol) is not used in the fibre")
+              "the model's own equation for it (its own stimulus protocol) is not used in the fibre; "
+              "--own-stimulus takes its pulse times instead")
     print(f"{result.model}: {len(result.x)} nodes, dx = {args.dx} mm, dt = {args.dt} ms, {args.split} splitting, "
           f"{args.reaction} reaction, the pulse in the {args.stimulus_step} step"
           + (", adaptive steps" if args.adaptive else ""))
@@ -605,6 +620,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dt", type=_number("positive"), default=0.01, help="splitting time step in ms (default 0.01)")
     s.add_argument("--stimulus", default="end", help="end | centre | a node index (default end)")
     s.add_argument("--firing-times", type=_times, default=[0.0], help="stimulus times in ms, comma-separated (default 0)")
+    s.add_argument("--own-stimulus", action="store_true",
+                   help="the pulse times and width of the model's own stimulus equation instead of --firing-times "
+                        "(the amplitude at the stimulated node stays --stimulus-current)")
     s.add_argument("--split", choices=("godunov", "strang"), default="godunov")
     s.add_argument("--diffusion", choices=("implicit-euler", "crank-nicolson"), default="implicit-euler")
     s.add_argument("--coupling", choices=("lagged", "implicit"), default="lagged",
