@@ -80,3 +80,20 @@ def test_outcomes_and_messages(report):
             if missing or not named:
                 wrong.append((r["file"], "message lacks", missing, r["message"][:400]))
     assert not wrong
+
+
+def test_check_passes_missing_values_zero_on_to_every_model(tmp_path):
+    """`myoforge check --missing-values zero` was accepted and ignored: herz-bonhoeffer (initial values and
+    rate constants missing) still came out as missing values."""
+    import shutil
+
+    from conftest import devset_model
+
+    src = devset_model("herz-bonhoeffer")
+    shutil.copy(src, tmp_path / src.name)
+    for flag, outcome in ((["--missing-values", "zero"], "simulated"), ([], "missing_values")):
+        report = tmp_path / f"report{len(flag)}.jsonl"
+        run = subprocess.run([sys.executable, "-m", "myoforge", "check", str(tmp_path), "--jobs", "1", "--quiet",
+                              "--report", str(report), *flag], capture_output=True, text=True, timeout=600)
+        assert run.returncode == 0, run.stderr
+        assert json.loads(report.read_text().splitlines()[0])["outcome"] == outcome, flag

@@ -57,7 +57,8 @@ def find_models(paths) -> list[Path]:
     return out
 
 
-def check_one(path, duration: float = 1.0, strict: bool = False, parameter_file=None) -> dict:
+def check_one(path, duration: float = 1.0, strict: bool = False, parameter_file=None,
+              missing_values: str = "refuse") -> dict:
     """Run the pipeline on one file in this process; returns the report row."""
     from myoforge.codegen import compile_model
     from myoforge.codegen.errors import CellMLError, CompileError, UnsupportedModelError
@@ -71,7 +72,7 @@ def check_one(path, duration: float = 1.0, strict: bool = False, parameter_file=
         from myoforge.codegen.pipeline import repairs_of
 
         row["warnings"] = [str(w) for w in repairs_of(path, strict=strict, parameter_file=parameter_file)]
-        module = compile_model(path, strict=strict, parameter_file=parameter_file)
+        module = compile_model(path, strict=strict, parameter_file=parameter_file, missing_values=missing_values)
         stage = "simulate"
         kernel = Kernel(module)
         row["states"] = kernel.n_states
@@ -113,11 +114,11 @@ def _die_with(parent: int) -> None:
         os._exit(1)
 
 
-def _worker(path, duration, strict, parameter_file, conn, parent=None):
+def _worker(path, duration, strict, parameter_file, conn, parent=None, missing_values="refuse"):
     if parent is not None:
         _die_with(parent)
     try:
-        row = check_one(path, duration, strict, parameter_file)
+        row = check_one(path, duration, strict, parameter_file, missing_values)
     except BaseException:  # noqa: BLE001
         row = {"file": str(path), "outcome": "crash", "message": traceback.format_exc(limit=6)}
     conn.send(row)
@@ -125,7 +126,8 @@ def _worker(path, duration, strict, parameter_file, conn, parent=None):
 
 
 def run_check(paths, jobs: int | None = None, timeout: float = 300.0, duration: float = 1.0,
-              strict: bool = False, parameter_file=None, report=None, progress=None) -> list[dict]:
+              strict: bool = False, parameter_file=None, report=None, progress=None,
+              missing_values: str = "refuse") -> list[dict]:
     """Check every model under ``paths`` with ``jobs`` processes; write JSON lines to ``report``."""
     files = find_models(paths)
     jobs = max(1, jobs or os.cpu_count() or 1)
@@ -142,7 +144,7 @@ def run_check(paths, jobs: int | None = None, timeout: float = 300.0, duration: 
                 path = pending.popleft()
                 recv, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(target=_worker, args=(str(path), duration, strict, parameter_file, send,
-                                                         os.getpid()), daemon=True)
+                                                         os.getpid(), missing_values), daemon=True)
                 proc.start()
                 send.close()
                 running[proc] = (path, recv, time.monotonic())

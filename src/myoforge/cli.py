@@ -496,7 +496,7 @@ def _cmd_check(args):
 
     rows = run_check(args.paths, jobs=args.jobs, timeout=args.timeout, duration=args.duration,
                      strict=args.strict, parameter_file=args.parameter_file, report=args.report,
-                     progress=None if args.quiet else progress)
+                     progress=None if args.quiet else progress, missing_values=args.missing_values)
     print(summary(rows))
     if args.report:
         print(f"report: {args.report}")
