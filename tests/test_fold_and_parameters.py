@@ -63,3 +63,46 @@ def test_all_parameters_are_settable_without_recompiling(tmp_path, fresh_cache):
     # the default is the file's value: a period changed at run time moves the model's own stimulus
     late = simulate(full, 30.0, dt_out=0.1, parameters={"stimulus/start": 20.0})
     assert late["membrane/V"][late.t < 19.0].max() < -50.0 < late["membrane/V"].max()
+
+
+GHK_LARGE_Z = """<?xml version="1.0"?>
+<model xmlns="http://www.cellml.org/cellml/1.0#" xmlns:cellml="http://www.cellml.org/cellml/1.0#" name="ghk_large_z">
+  <component name="c">
+    <variable name="t" units="dimensionless"/>
+    <variable name="P" units="dimensionless" initial_value="1e-3"/>
+    <variable name="F" units="dimensionless" initial_value="96.48"/>
+    <variable name="RT" units="dimensionless" initial_value="2.579"/>
+    <variable name="psi_m" units="dimensionless" initial_value="-28.0"/>
+    <variable name="psi_c" units="dimensionless" initial_value="-86.4"/>
+    <variable name="C_m" units="dimensionless" initial_value="0.03"/>
+    <variable name="C_c" units="dimensionless" initial_value="0.02"/>
+    <math xmlns="http://www.w3.org/1998/Math/MathML">
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>C_c</ci></apply>
+        <apply><times/><ci>P</ci>
+          <apply><divide/><apply><times/><cn cellml:units="dimensionless">-1</cn><ci>F</ci>
+            <apply><minus/><ci>psi_m</ci><ci>psi_c</ci></apply></apply><ci>RT</ci></apply>
+          <apply><divide/>
+            <apply><minus/><ci>C_m</ci><apply><times/><ci>C_c</ci><apply><exp/>
+              <apply><times/><apply><divide/><ci>F</ci><ci>RT</ci></apply>
+                <apply><minus/><ci>psi_m</ci><ci>psi_c</ci></apply></apply></apply></apply></apply>
+            <apply><minus/><cn cellml:units="dimensionless">1</cn><apply><exp/>
+              <apply><times/><apply><divide/><ci>F</ci><ci>RT</ci></apply>
+                <apply><minus/><ci>psi_m</ci><ci>psi_c</ci></apply></apply></apply></apply>
+          </apply></apply></apply>
+    </math>
+  </component>
+</model>
+"""
+
+
+def test_a_ghk_flux_whose_constant_exponent_overflows_folds_to_its_limit(tmp_path):
+    """chang_fujita_b_1999 (corpus): z = F (psi_m - psi_c) / RT = 2184.7 is a constant (its units make it
+    1000x too large), so P (-z) (C_m - C_c e^z) / (1 - e^z) folded to numbers beyond double range, was left as
+    literals, and e^z = inf made 0 * inf = NaN at the first call.  The exponentials now cancel: the rate is
+    -P z C_c to double precision (C_m e^-z is 1e-949 of it), so C_c(t) = C_c(0) exp(-P z t)."""
+    f = tmp_path / "ghk_large_z.cellml"
+    f.write_text(GHK_LARGE_Z)
+    k = Kernel(compiled(f))
+    r = simulate(k, 1.0, rtol=1e-10, atol=1e-14)
+    z = 96.48 * 58.4 / 2.579
+    assert r["c/C_c"][-1] == pytest.approx(0.02 * np.exp(-1e-3 * z), rel=1e-7)
