@@ -33,7 +33,12 @@ line.  None changes the model's mathematics:
     libcellml's parser refuses) loses the sign: the same number.
 ``duplicate-connection``
     the same ``map_variables`` pair repeated inside one ``<connection>``
-    (libcellml: "Connection ... is not unique"): the repeat is dropped.
+    (libcellml: "Connection ... is not unique"): the repeat is dropped; a
+    second ``<connection>`` of the same two components: its mappings are
+    merged into the first (turned round if its components are).
+``encapsulation-groups``
+    several encapsulation ``<group>`` elements whose trees name disjoint
+    components (libcellml: "more than one encapsulation element"): one group.
 
 """
 from __future__ import annotations
@@ -257,12 +262,71 @@ class _Repairer:
                               "'Connection ... is not unique') removed")
                 seen.add(key)
 
+    def duplicate_connections(self):
+        """A second ``<connection>`` of the same pair of components (CellML 1.x allows one): its mappings go
+        into the first (turned round where its components are), a mapping the first has already is
+        dropped, and the second element is removed."""
+        conn = re.compile(r"<connection\b[^>]*>(.*?)</connection\s*>", re.S)
+        comps = re.compile(r"""<map_components\b[^>]*?component_1\s*=\s*["']([^"']+)["'][^>]*?"""
+                           r"""component_2\s*=\s*["']([^"']+)["']""", re.S)
+        mapping = re.compile(r"""<map_variables\b[^>]*?variable_1\s*=\s*["']([^"']+)["'][^>]*?"""
+                             r"""variable_2\s*=\s*["']([^"']+)["'][^>]*?(?:/>|>\s*</map_variables\s*>)""", re.S)
+        first = {}  # unordered pair -> (orientation, insertion point, mappings it holds)
+        for m in conn.finditer(self.masked):
+            c = comps.search(self.masked, m.start(1), m.end(1))
+            if c is None:
+                continue
+            pair = (c.group(1), c.group(2))
+            key = frozenset(pair)
+            maps = [(mm.group(1), mm.group(2)) for mm in mapping.finditer(self.masked, m.start(1), m.end(1))]
+            if key not in first:
+                first[key] = (pair, m.end(1), set(maps))
+                continue
+            orientation, insert_at, held = first[key]
+            turn = pair != orientation
+            moved = []
+            for a, b in maps:
+                a, b = (b, a) if turn else (a, b)
+                if (a, b) not in held:
+                    held.add((a, b))
+                    moved.append(f'<map_variables variable_1="{a}" variable_2="{b}"/>')
+            self.edit(insert_at, insert_at, "".join(f"\n        {x}" for x in moved) + ("\n    " if moved else ""),
+                      m.start(), "duplicate-connection",
+                      f"a second connection of components '{pair[0]}' and '{pair[1]}' (CellML allows one; libcellml: "
+                      f"'Connection ... is not unique'): its {len(maps)} mapping(s) merged into the first")
+            self.edits.append(_Edit(m.start(), m.end(), ""))
+
+    def encapsulation_groups(self):
+        """Several encapsulation ``<group>`` elements (libcellml: 'more than one encapsulation element') whose
+        hierarchies name disjoint components: the later trees move into the first group."""
+        group = re.compile(r"<group\b[^>]*>(.*?)</group\s*>", re.S)
+        enc = re.compile(r"""<relationship_ref\b[^>]*relationship\s*=\s*["']encapsulation["'][^>]*/>""")
+        names = re.compile(r"""<component_ref\b[^>]*component\s*=\s*["']([^"']+)["']""")
+        groups = [m for m in group.finditer(self.masked) if enc.search(m.group(1))]
+        if len(groups) < 2:
+            return
+        seen = set(names.findall(groups[0].group(1)))
+        for m in groups[1:]:
+            mine = set(names.findall(m.group(1)))
+            if mine & seen or any(re.search(r"<relationship_ref\b", x) for x in [enc.sub("", m.group(1))]):
+                return  # overlapping (or mixed) hierarchies: not merged; libcellml reports them
+            seen |= mine
+        body_end = groups[0].end(1)
+        for m in groups[1:]:
+            tree = enc.sub("", self.text[m.start(1):m.end(1)]).strip()
+            self.edit(body_end, body_end, "\n        " + tree + "\n    ", m.start(), "encapsulation-groups",
+                      "a further encapsulation group (libcellml takes one) merged into the first; its components "
+                      f"({', '.join(sorted(names.findall(m.group(1))))}) are in no other group")
+            self.edits.append(_Edit(m.start(), m.end(), ""))
+
 
 def repair(text: str, file: str) -> tuple[str, list[Issue]]:
     """Return the repaired text and one warning per repair."""
     r = _Repairer(text, file)
     r.plus_sign()
     r.duplicate_mappings()
+    r.duplicate_connections()
+    r.encapsulation_groups()
     r.e_notation()
     r.math_metadata()
     r.ids()

@@ -340,3 +340,54 @@ def test_missing_values_are_refused_by_default_and_zero_on_request(tmp_path, cap
     notes = [str(w) for w in a.warnings if "--missing-values zero" in str(w)]
     assert len(notes) == 2
     assert main(["simulate-cell", str(f), "--duration", "1", "--missing-values", "zero"]) == 0
+
+
+def _three_components(connections: str, groups: str) -> str:
+    """env (time), src (x' = -k x, k from par), par (k): the same model whatever the connections' layout."""
+    return (HEAD +
+            '<units name="per_s"><unit units="second" exponent="-1"/></units>\n'
+            '<component name="env"><variable name="t" units="second" public_interface="out"/></component>\n'
+            '<component name="par"><variable name="k" units="per_s" initial_value="0.5" public_interface="out"/>'
+            '<variable name="t" units="second" public_interface="in"/></component>\n'
+            '<component name="src"><variable name="t" units="second" public_interface="in"/>'
+            '<variable name="k" units="per_s" public_interface="in"/>'
+            '<variable name="x" units="dimensionless" initial_value="2"/>'
+            f'<math {MATHNS}><apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>x</ci></apply>'
+            '<apply><times/><apply><minus/><ci>k</ci></apply><ci>x</ci></apply></apply></math></component>\n'
+            '<component name="sub1"/><component name="sub2"/>\n'
+            + connections + groups + '</model>\n')
+
+
+def _conn(c1, c2, *pairs):
+    maps = "".join(f'<map_variables variable_1="{a}" variable_2="{b}"/>' for a, b in pairs)
+    return f'<connection><map_components component_1="{c1}" component_2="{c2}"/>{maps}</connection>\n'
+
+
+def test_a_second_connection_of_a_pair_and_further_encapsulation_groups_are_merged(tmp_path):
+    """Corpus: butera_single_cell_1999 (a second connection of one pair: 'Connection ... is not unique') and
+    Modele_KAPELA (three encapsulation groups: 'more than one encapsulation element') were refused; merged,
+    they give the model that has them as one."""
+    from myoforge.runtime import Kernel, simulate
+
+    group = '<group><relationship_ref relationship="encapsulation"/>{}</group>\n'
+    one = (_conn("env", "src", ("t", "t")) + _conn("env", "par", ("t", "t")) + _conn("par", "src", ("k", "k")),
+           group.format('<component_ref component="src"><component_ref component="sub1"/></component_ref>'
+                        '<component_ref component="par"><component_ref component="sub2"/></component_ref>'))
+    split = (_conn("env", "src", ("t", "t")) + _conn("par", "src", ("t", "t")) + _conn("env", "par", ("t", "t"))
+             + _conn("src", "par", ("k", "k"), ("t", "t")),  # turned round, with a mapping the first has
+             group.format('<component_ref component="src"><component_ref component="sub1"/></component_ref>')
+             + group.format('<component_ref component="par"><component_ref component="sub2"/></component_ref>'))
+    runs = {}
+    for name, (connections, groups) in (("one", one), ("split", split)):
+        f = tmp_path / f"{name}.cellml"
+        f.write_text(_three_components(connections, groups))
+        if name == "split":
+            with pytest.raises(CellMLError, match="not unique|more than one encapsulation"):
+                analyse_model(f, strict=True)
+            kinds = [str(w) for w in analyse_model(f).warnings]
+            assert any("repaired (duplicate-connection): a second connection of components 'src' and 'par'" in w
+                       for w in kinds), kinds
+            assert any("repaired (encapsulation-groups)" in w for w in kinds), kinds
+        runs[name] = simulate(Kernel(compiled(f)), 2.0, rtol=1e-10, atol=1e-12)["src/x"]
+    assert np.array_equal(runs["one"], runs["split"])
+    assert runs["one"][-1] == pytest.approx(2.0 * np.exp(-1.0), rel=1e-7)
