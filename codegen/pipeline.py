@@ -111,10 +111,8 @@ def load_parameter_file(parameter_file) -> dict:
 
 
 def _parameter_toml(path: Path) -> dict:
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        import tomli as tomllib
+    from myoforge._toml import tomllib
+
     try:
         return tomllib.loads(path.read_text())
     except OSError as exc:

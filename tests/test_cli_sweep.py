@@ -459,3 +459,24 @@ def test_own_stimulus_takes_the_models_pulse_times_in_a_fibre(tmp_path, capsys):
                 assert list(z["stimulus_times"]) == [10.0, 30.0, 50.0]
     assert aps == {"firing-times 0": 1, "own": 3}
     assert "the model's own stimulus: 3 pulse(s) of 0.5 ms from t = 10 ms" in capsys.readouterr().out
+
+
+def test_the_package_top_level_gives_the_everyday_names_without_heavy_imports():
+    """`import myoforge` exported only __version__: now the everyday names (loaded on first use), with neither
+    sympy, libcellml nor SciPy imported by the package itself; `myoforge --version`; one TOML fallback."""
+    code = ("import sys, myoforge; heavy = [m for m in ('sympy', 'libcellml', 'scipy') if m in sys.modules]; "
+            "r = myoforge.simulate(myoforge.Kernel('shorten_fast'), 5.0); "
+            "print(heavy, r['wal_environment/vS'].max() > 20, callable(myoforge.simulate_fibre), "
+            "issubclass(myoforge.IntegrationError, Exception), callable(myoforge.compile_model))")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert run.stdout.split() == ["[]", "True", "True", "True", "True"]
+    version = subprocess.run([sys.executable, "-m", "myoforge", "--version"], capture_output=True, text=True)
+    import myoforge
+
+    assert version.returncode == 0 and version.stdout.strip() == f"myoforge {myoforge.__version__}"
+    with pytest.raises(AttributeError, match="no attribute 'simulate_cell'"):
+        myoforge.simulate_cell  # noqa: B018
+    root = Path(__file__).resolve().parent.parent
+    fallbacks = [str(p.relative_to(root)) for d in ("codegen", "runtime", "src") for p in (root / d).rglob("*.py")
+                 if "import tomli as tomllib" in p.read_text()]
+    assert fallbacks == ["src/myoforge/_toml.py"], fallbacks

@@ -74,10 +74,8 @@ def read_toml(path) -> tuple[str, dict]:
 
 
 def _toml():
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python < 3.11
-        import tomli as tomllib
+    from myoforge._toml import tomllib
+
     return tomllib
 
 

@@ -135,10 +135,7 @@ def _bundled_spec(model: str):
     """(CellML file, models.toml entry) of a bundled model named ``model`` (when no such path exists), else None."""
     if Path(model).exists() or model.endswith(".cellml"):
         return None
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        import tomli as tomllib
+    from myoforge._toml import tomllib
     import myoforge.cellml_models as bundled
 
     folder = Path(bundled.__file__).parent
@@ -564,7 +561,10 @@ def _cmd_cache(args):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from myoforge import __version__
+
     p = _Parser(prog="myoforge", description="CellML models to compiled kernels and simulations")
+    p.add_argument("--version", action="version", version=f"myoforge {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("info", help="describe a CellML model")
