@@ -360,6 +360,12 @@ def test_a_tiny_fibre_step_is_refused_with_its_estimate_before_the_run(capsys):
     from myoforge.cli import main
 
     assert main(["simulate-fibre", "--dt", "1e-9", "--duration", "8", "--length", "4", "--dx", "0.125"]) == 2
+    from myoforge.runtime.fibre import MAX_FIBRE_STEPS, check_step_count
+
+    assert MAX_FIBRE_STEPS == 10**8
+    check_step_count(8.0, 8.0 / (0.99 * MAX_FIBRE_STEPS), 33)  # just under the bound: allowed
+    with pytest.raises(ValueError, match=r"1\.01e\+08 splitting steps of 33 nodes \(about 0\.37 CPU hours\)"):
+        check_step_count(8.0, 8.0 / (1.01 * MAX_FIBRE_STEPS), 33)  # just over it; 1.01e8 x 33 x 0.4 us
     assert "8e+09 splitting steps of 33 nodes (about" in capsys.readouterr().err
 
 

@@ -125,6 +125,9 @@ def plot_force(path, t, magnitude, spikes, slow, title: str = "") -> float:
     rax.set_ylabel("motor unit (1 = smallest)")
     rax.set_xlabel("time [ms]")
     from matplotlib.lines import Line2D
+    from matplotlib.ticker import MaxNLocator
+
+    rax.yaxis.set_major_locator(MaxNLocator(integer=True))  # units are whole numbers
 
     rax.legend(handles=[Line2D([], [], color="tab:blue", label="slow unit: spike"),
                         Line2D([], [], color="tab:orange", label="fast unit: spike")], fontsize=8,

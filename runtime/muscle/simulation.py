@@ -609,6 +609,8 @@ class WholeMuscle:
         """What the structure was built from (its configuration tables) and a checksum of what was built
         (mesh, fibres' grid points, the units' fibres and types), so that a checkpoint of another muscle is
         refused on resume even where two configurations build different muscles from equal tables."""
+        if getattr(self, "_structure_cache", None) is not None:  # built once: its hash need not be made again
+            return self._structure_cache
         import hashlib
 
         s = self.structure
@@ -619,7 +621,8 @@ class WholeMuscle:
             h.update(f"{a.dtype.str}{a.shape}".encode())
             h.update(a.tobytes())
         config = s.config.describe() if hasattr(s.config, "describe") else {}
-        return {**json.loads(json.dumps(config, default=str)), "sha256": h.hexdigest()}
+        self._structure_cache = {**json.loads(json.dumps(config, default=str)), "sha256": h.hexdigest()}
+        return self._structure_cache
 
     def run(self, checkpoint: str | os.PathLike | None = None, resume: bool = False, progress: bool = False,
             keep_fields: bool = False, each_ms=None, branch_from=None) -> MuscleResult:
