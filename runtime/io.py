@@ -62,7 +62,7 @@ def atomic_write(path, write, text: bool = False) -> Path:
 _CHECKSUM = "_sha256"
 
 
-def _digest(arrays: dict) -> str:
+def array_digest(arrays: dict) -> str:
     """SHA-256 over the arrays' names, dtypes, shapes and bytes, in name order."""
     import hashlib
 
@@ -81,7 +81,7 @@ def save_checked_npz(path, **arrays) -> Path:
     import numpy as np
 
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
-    digest = np.array(_digest(arrays))
+    digest = np.array(array_digest(arrays))
     return atomic_write(path, lambda f: np.savez(f, **arrays, **{_CHECKSUM: digest}))
 
 
@@ -107,7 +107,7 @@ def load_checked_npz(path, what: str = "file") -> dict:
     stored = arrays.pop(_CHECKSUM, None)
     if stored is None:
         raise DamagedFileError(f"{path}: the {what} has no checksum (not written by this version of myoforge)")
-    if str(stored) != _digest(arrays):
+    if str(stored) != array_digest(arrays):
         raise DamagedFileError(f"{path}: the {what}'s contents do not match its checksum (changed on disk)")
     return arrays
 

@@ -611,17 +611,14 @@ class WholeMuscle:
         refused on resume even where two configurations build different muscles from equal tables."""
         if getattr(self, "_structure_cache", None) is not None:  # built once: its hash need not be made again
             return self._structure_cache
-        import hashlib
+        from ..io import array_digest
 
         s = self.structure
-        h = hashlib.sha256()
-        for a in (s.muscle.mesh.nodes, s.muscle.mesh.elements, s.fibres.x, s.fibres.offsets, s.units.fibre_unit,
-                  s.units.slow):
-            a = np.ascontiguousarray(a)
-            h.update(f"{a.dtype.str}{a.shape}".encode())
-            h.update(a.tobytes())
+        digest = array_digest({"nodes": s.muscle.mesh.nodes, "elements": s.muscle.mesh.elements,
+                               "grid_points": s.fibres.x, "offsets": s.fibres.offsets,
+                               "fibre_unit": s.units.fibre_unit, "slow": s.units.slow})
         config = s.config.describe() if hasattr(s.config, "describe") else {}
-        self._structure_cache = {**json.loads(json.dumps(config, default=str)), "sha256": h.hexdigest()}
+        self._structure_cache = {**json.loads(json.dumps(config, default=str)), "sha256": digest}
         return self._structure_cache
 
     def run(self, checkpoint: str | os.PathLike | None = None, resume: bool = False, progress: bool = False,
