@@ -486,7 +486,7 @@ def _record_timings(folder: Path, stages: dict) -> None:
         recorded = {}
     recorded.update({"build": stages})
     for stage, seconds in stages.items():
-        log.info("build %s: %.3f s", stage, seconds)
+        log.debug("build %s: %.3f s", stage, seconds)
     path.write_text(json.dumps(recorded, indent=1) + "\n")
 
 

@@ -231,7 +231,7 @@ def generate(path, inputs=(), parameters=(), outputs=(), module_name: str | None
     )
     timings["print"] = time.perf_counter() - t0
     for stage, seconds in timings.items():
-        log.info("%s: %.3f s", stage, seconds)
+        log.debug("%s: %.3f s", stage, seconds)
     return src
 
 

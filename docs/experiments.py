@@ -15,6 +15,7 @@ experiment with the thesis' figure and numbers (docs/experiments.md); figures go
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from pathlib import Path
@@ -66,6 +67,8 @@ def main(argv=None):
     ap.add_argument("--report", type=Path, default=HERE / "experiments.md")
     ap.add_argument("--no-design", action="store_true", help="5.4 without the automatic FES design")
     args = ap.parse_args(argv)
+    # each run's progress: a bar on a terminal, a time-stamped line every 30 s in a log (nohup, a scheduler)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     from myoforge.runtime.muscle.study import run_study
 
     from experiments_report import write_report
@@ -79,7 +82,8 @@ def main(argv=None):
     if not args.report_only:
         for s in chosen:
             t0 = time.perf_counter()
-            run_study(s, args.out / s.slug, murf_cache=args.out / "murf_cache", processes=args.processes)
+            run_study(s, args.out / s.slug, murf_cache=args.out / "murf_cache", processes=args.processes,
+                      progress=True)
             walls[s.slug] = time.perf_counter() - t0
             print(f"== {s.section} {s.title}: {walls[s.slug]:.0f} s", flush=True)
             if s.section == "5.4" and not args.no_design:

@@ -13,7 +13,6 @@ segment is the value the switch has there, whatever the integrator probes.
 """
 from __future__ import annotations
 
-import sys
 import time as _time
 import warnings
 from typing import Mapping
@@ -23,6 +22,7 @@ from scipy.integrate import ODEintWarning, odeint
 
 from .errors import IntegrationError
 from .kernels import Kernel
+from .progress import Progress
 from .protocols import Builtin, Constant, Protocol
 from .results import CellResult
 
@@ -279,35 +279,10 @@ def simulate(
                 raise ValueError(f"cvode_options['vector_ops'] must be one of {list(VECTOR_OPS)}, got {value!r}")
         elif isinstance(value, str) or int(value) != value or value < 0:
             raise ValueError(f"cvode_options[{key!r}] must be a non-negative integer, got {value!r}")
-    show = progress and sys.stderr.isatty()
-    if backend == "none":
-        states_out = np.empty((len(t_eval), 0))
-        stats = {"steps": 0, "rhs_evaluations": 0, "jacobian_evaluations": 0, "lu_factorisations": 0,
-                 "segments": 0, "method_switches": 0}
-    elif backend == "cvode":
-        try:
-            states_out, stats = _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
-                                                 max_steps_per_segment, show, options, sens)
-        except IntegrationError as exc:
-            if not chosen:
-                raise
-            # backend="auto": LSODA (Adams/BDF switching, dense Jacobian) succeeds on some models where CVODE's
-            # BDF does not; try it, and say so.  If it fails too, both failures are reported.
-            first = str(exc).splitlines()[0]
-            try:
-                states_out, stats = _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v,
-                                                     max_step, max_steps_per_segment, show)
-            except IntegrationError as exc2:
-                # both failed: report CVODE's failure (its state and culprit), and that LSODA failed too
-                raise IntegrationError(f"{first} (backend auto: LSODA was tried next and failed too: "
-                                       f"{str(exc2).splitlines()[0].split(': ', 1)[-1]})",
-                                       exc.t, exc.state, exc.inputs, exc.culprit) from None
-            backend = "lsoda"
-            stats["fallback"] = f"CVODE failed ({first}); integrated with LSODA instead"
-            warnings.warn(f"{kernel.name}: {stats['fallback']}", stacklevel=2)
-    else:
-        states_out, stats = _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
-                                             max_steps_per_segment, show)
+    with Progress(kernel.name, float(edges[-1]) - float(edges[0]), kernel.units.get(kernel.voi_name, ""),
+                  enabled=progress) as reporter:
+        states_out, stats, backend = _integrate(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
+                                                max_steps_per_segment, reporter, options, sens, backend, chosen)
     stats["backend"] = backend
     stats["cpu_seconds"] = _time.process_time() - cpu0
     stats["wall_seconds"] = _time.perf_counter() - wall0
@@ -340,6 +315,40 @@ def _check_start(kernel, t0, y, p, proto_list):
     raise IntegrationError(f"{kernel.name}: the right-hand side is not finite at the start time t = {t0:g} (a "
                            "singularity of the model there, or an initial value or parameter that makes one)",
                            t0, state, dict(zip(kernel.input_names, u)), culprit(kernel, t0, y, p, u))
+
+
+def _integrate(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress, options,
+               sens, backend, chosen):
+    """The chosen backend's states at ``t_eval``, its statistics, and the backend that gave them."""
+    if backend == "none":
+        states_out = np.empty((len(t_eval), 0))
+        stats = {"steps": 0, "rhs_evaluations": 0, "jacobian_evaluations": 0, "lu_factorisations": 0,
+                 "segments": 0, "method_switches": 0}
+    elif backend == "cvode":
+        try:
+            states_out, stats = _integrate_cvode(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
+                                                 max_steps, progress, options, sens)
+        except IntegrationError as exc:
+            if not chosen:
+                raise
+            # backend="auto": LSODA (Adams/BDF switching, dense Jacobian) succeeds on some models where CVODE's
+            # BDF does not; try it, and say so.  If it fails too, both failures are reported.
+            first = str(exc).splitlines()[0]
+            try:
+                states_out, stats = _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v,
+                                                     max_step, max_steps, progress)
+            except IntegrationError as exc2:
+                # both failed: report CVODE's failure (its state and culprit), and that LSODA failed too
+                raise IntegrationError(f"{first} (backend auto: LSODA was tried next and failed too: "
+                                       f"{str(exc2).splitlines()[0].split(': ', 1)[-1]})",
+                                       exc.t, exc.state, exc.inputs, exc.culprit) from None
+            backend = "lsoda"
+            stats["fallback"] = f"CVODE failed ({first}); integrated with LSODA instead"
+            warnings.warn(f"{kernel.name}: {stats['fallback']}", stacklevel=3)
+    else:
+        states_out, stats = _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
+                                             max_steps, progress)
+    return states_out, stats, backend
 
 
 def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step, max_steps, progress):
@@ -440,18 +449,8 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
             states_out[out_k:k_end] = sol[1:1 + n_new]
         out_k = k_end
         y = sol[-1].copy()
-        _progress(kernel, b, edges[-1], progress)
-    _progress(kernel, None, None, progress)
+        progress.update(b - edges[0])
     return states_out, stats
-
-
-def _progress(kernel, t, t_end, on):
-    if not on:
-        return
-    if t is None:
-        print(file=sys.stderr)
-    else:
-        print(f"\r  t = {t:.6g} / {t_end:.6g} {kernel.units.get(kernel.voi_name, '')}", end="", file=sys.stderr)
 
 
 def cvode_available() -> bool:

@@ -78,6 +78,7 @@ from scipy.linalg import lapack, solve_banded
 
 from .errors import IntegrationError
 from .kernels import Kernel
+from .progress import Progress
 
 UA_PER_CM2_PER_UA_PER_MM2 = 100.0
 UF_PER_CM2_PER_UF_PER_MM2 = 100.0
@@ -757,9 +758,7 @@ class Fibre:
         done = np.zeros(n, bool)
         peak = V.copy()
         timing = {"reaction": 0.0, "diffusion": 0.0, "extracellular": 0.0}
-        import sys
-
-        progress = progress and sys.stderr.isatty()
+        reporter = Progress(f"{k.name} fibre", duration, "ms", enabled=progress)
         clock = _time.perf_counter
         t_start, cpu_start = clock(), _time.process_time()
 
@@ -925,9 +924,8 @@ class Fibre:
                     probe_t.append(end * dt)
                     probe_V.append(Vn[probes].copy())
             if progress and end_step % max(n_steps // 50, 1) == 0:
-                print(f"\r{k.name} fibre: t = {end_step * dt:.2f} / {duration} ms", end="", file=sys.stderr, flush=True)
-        if progress:
-            print(file=sys.stderr)
+                reporter.update(end_step * dt)
+        reporter.close()
         # activation time: parabola through the rates at t_{k-1/2}, t_{k+1/2}, t_{k+3/2}
         act = np.full(n, np.nan)
         found = best_k >= 0
@@ -1005,16 +1003,16 @@ def run_murfs(murfs, processes: int | None = None, progress: bool = True) -> lis
     A worker that dies (killed, out of memory) does not hang the run: the MURFs that had not finished are
     named in the :class:`IntegrationError` raised."""
     import os
-    import sys
 
     murfs = list(murfs)
     processes = processes or os.cpu_count() or 1
-    show = progress and sys.stderr.isatty()
     results = [None] * len(murfs)
+    reporter = Progress("MURFs", len(murfs), enabled=progress)
 
     def report(done):
-        if show:
-            print(f"\rMURFs: {done}/{len(murfs)}", end="" if done < len(murfs) else "\n", file=sys.stderr, flush=True)
+        reporter.update(done)
+        if done == len(murfs):
+            reporter.close()
 
     if processes == 1 or len(murfs) <= 1:
         for i, m in enumerate(murfs):

@@ -40,7 +40,8 @@ from scipy.sparse.linalg import splu
 
 from .errors import IntegrationError
 from .fem import (GAUSS3_W, GAUSS3_X, VTK_HEX27, HexMesh, box_mesh, gauss_points, read_mesh,  # noqa: F401 - re-exported
-                  tensor_basis, with_corners)
+                   tensor_basis, with_corners)
+from .progress import Progress
 
 # -- the material law ----------------------------------------------------------
 
@@ -523,12 +524,10 @@ class Mechanics:
 
         If a step fails, the :class:`SeriesError` raised carries what was solved before it
         (``.forces``, ``.solution``, ``.step``), so the work is not lost."""
-        import sys
-
-        show = progress and sys.stderr.isatty()
         u = p = None
         forces, sol = [], None
         activations = list(activations)
+        reporter = Progress("mechanics", len(activations), "steps", enabled=progress)
         for i, (A1, A2) in enumerate(activations):
             self.set_activation(A1, A2)
             try:
@@ -540,9 +539,8 @@ class Mechanics:
             sol = sol_i
             u, p = sol.u, sol.p
             forces.append(self.reaction_force(u, p, reaction_nodes))
-            if show:
-                print(f"\rmechanics: {i + 1}/{len(activations)}", end="" if i + 1 < len(activations) else "\n",
-                      file=sys.stderr, flush=True)
+            reporter.update(i + 1)
+        reporter.close()
         return np.array(forces), sol
 
     def write_vtu(self, path, u=None, p=None):

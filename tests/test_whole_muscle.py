@@ -6,6 +6,7 @@ import io
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -286,13 +287,19 @@ def test_resume_after_a_kill_gives_the_same_trace_bit_for_bit(tmp_path):
     assert (tmp_path / "killed" / "force.csv").read_text() == (tmp_path / "whole" / "force.csv").read_text()
 
 
-def test_cli_run_folder_and_compare(tmp_path, capsys):
+def test_cli_run_folder_and_compare(tmp_path, capsys, monkeypatch):
     from myoforge.cli import main
 
     cfg = _tiny(tmp_path, "c", duration=20.0, t_phys=10.0)
+    monkeypatch.setenv("MYOFORGE_PROGRESS_INTERVAL", "0")  # a record at every update, as a long run's log has
     assert main(["simulate-muscle", str(cfg), "--out", str(tmp_path / "run")]) == 0
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert "peak |F|" in out and "R^2" in out
+    # stderr is not a terminal here (as under nohup or a scheduler): progress comes as log lines with an ETA
+    assert "\r" not in err
+    assert re.search(r"^\d\d:\d\d:\d\d whole muscle: 5 / 20 ms \(25 %\), interval 1/2: mechanics 5/10 ms, "
+                     r"\|F\| = [0-9.]+ N, \d+ s elapsed, ETA \d+ s$", err, re.M), err
+    assert re.search(r"interval 2/2: MURFs \d/\d", err) and re.search(r"20 / 20 ms \(100 %\).*, done after", err)
     for f in ("force.csv", "force.png", "run.json", "config.toml", "muscle_final.vtu", "series/muscle.pvd"):
         assert (tmp_path / "run" / f).exists(), f
     pvd = (tmp_path / "run" / "series" / "muscle.pvd").read_text()

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +38,7 @@ import numpy as np
 
 from ..fibre import CellRoles, Fibre, FibreParameters
 from ..mechanics import Mechanics, MuscleMaterial, fibre_stress
+from ..progress import Progress
 from .activation import FiringTrains
 from .config import MuscleStructure
 from .mapping import ActivationMap
@@ -630,7 +630,6 @@ class WholeMuscle:
         differ only in their drive table's rows from t_k on and in their duration (one protocol's
         continuations, e.g. the candidates of :func:`.study.design_fes`)."""
         n_int = int(round(self.duration / self.t_phys))
-        show = progress and sys.stderr.isatty()
         mech = self.mechanics
         u = np.zeros((mech.mesh.n_nodes, 3))
         p = np.zeros(mech.mesh.n_pressure)
@@ -655,13 +654,14 @@ class WholeMuscle:
             self.pool.share(self.pool.states)
         timing = {"murfs_wall": 0.0, "mapping": 0.0, "mechanics": 0.0, "newton_iterations": 0}
         fields_out = None
+        reporter = Progress("whole muscle", n_int * self.t_phys, "ms", enabled=progress, start=k0 * self.t_phys)
         try:
             for k in range(k0, n_int):
                 t0, t1 = k * self.t_phys, (k + 1) * self.t_phys
                 self.trains.advance(t0, t1)  # appends this interval's spikes to trains.spikes
                 c = time.perf_counter()
-                report = (lambda i, n: print(f"\rinterval {k + 1}/{n_int}: MURFs {i}/{n}", end="",
-                                             file=sys.stderr, flush=True)) if show else None
+                report = (lambda i, n: reporter.update(t0, f"interval {k + 1}/{n_int}: MURFs {i}/{n}")
+                          ) if progress else None
                 A1, A2 = self.pool.advance(t0, t1, [np.asarray(s) for s in self.trains.spikes], report)
                 timing["murfs_wall"] += time.perf_counter() - c
                 A1, A2 = self._normalised(A1, A2)
@@ -683,9 +683,8 @@ class WholeMuscle:
                     rows.append([t0 + j + 1.0, *map(float, F), fa])
                     if each_ms is not None:
                         each_ms(t0 + j + 1.0, u, p, g2, pts2, F)
-                    if show:
-                        print(f"\rinterval {k + 1}/{n_int}: mechanics {j + 1}/{A1.shape[1]} ms, |F| = "
-                              f"{np.linalg.norm(F):.4g} N   ", end="", file=sys.stderr, flush=True)
+                    reporter.update(t0 + j + 1.0, f"interval {k + 1}/{n_int}: mechanics {j + 1}/{A1.shape[1]} ms, "
+                                    f"|F| = {np.linalg.norm(F):.4g} N")
                 if hasattr(self.trains.drive, "update"):  # closed loop: the next interval's E from this force
                     self.trains.drive.update(t1, float(np.linalg.norm(F)), self.t_phys)
                     if isinstance(self.pool, MpiMurfPool):
@@ -694,10 +693,10 @@ class WholeMuscle:
                     fields_out = (u.copy(), g2.copy())
                 if checkpoint is not None:
                     self._save_checkpoint(checkpoint, k + 1, u, p, rows)
+            reporter.close()
         finally:
             self.pool.close()
-            if show:
-                print(file=sys.stderr)
+            reporter.close(ok=False)  # a failed or interrupted run: says where it stopped (no-op after close())
         timing["murfs_cpu"] = self.pool.cpu_seconds
         if getattr(self.pool, "counts", None) is not None and not isinstance(self.pool, MpiMurfPool):
             timing["murf_intervals"] = dict(self.pool.counts)

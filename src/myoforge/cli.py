@@ -23,6 +23,7 @@ there is one) and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import sys
 import time
@@ -310,7 +311,7 @@ def _cmd_simulate_cell(args):
                              + (f"; did you mean {', '.join(close)}?" if close else ""))
     dt_out = args.dt_out or args.duration / 20000.0
     result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
-                      atol=args.atol, max_step=args.max_step, backend=args.backend, progress=True,
+                      atol=args.atol, max_step=args.max_step, backend=args.backend, progress=not args.quiet,
                       sensitivities=args.sensitivity or None, parameters=values or None)
     a2 = kernel.roles.get("crossbridge_a2", {}).get("name")
     print(result.summary(extra=a2))
@@ -428,7 +429,7 @@ def _cmd_simulate_fibre(args):
     result = simulate_fibre(kernel, args.duration, length=args.length, dx=args.dx, stimulus=stim,
                             firing_times=firing, dt=args.dt, splitting=args.split, theta=theta,
                             coupling=args.coupling, reaction=args.reaction, dt_record=args.dt_record,
-                            progress=True, roles=roles, stimulus_current=args.stimulus_current,
+                            progress=not args.quiet, roles=roles, stimulus_current=args.stimulus_current,
                             stimulus_step=args.stimulus_step, adaptive=args.adaptive, cell_parameters=values or None,
                             **tissue)
     st = result.stats
@@ -503,7 +504,7 @@ def _cmd_check(args):
 def _cmd_simulate_muscle(args):
     from myoforge.runtime.muscle.run import simulate_muscle
 
-    result, paths = simulate_muscle(args.config, args.out, resume=args.resume, progress=True,
+    result, paths = simulate_muscle(args.config, args.out, resume=args.resume, progress=not args.quiet,
                                     processes=args.processes, mpi=args.mpi, murf_cache=args.murf_cache)
     if result is None:  # an MPI rank other than 0: rank 0 reports
         return 0
@@ -665,7 +666,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=_number("positive"), default=1.0,
                    help="length of the short simulation, in each model's time units (default 1)")
     s.add_argument("--report", default=None, metavar="JSONL", help="write one JSON object per model")
-    s.add_argument("--quiet", action="store_true", help="no line per model")
     _source(s)
     s.set_defaults(func=_cmd_check)
 
@@ -710,7 +710,43 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("action", choices=("info", "clean"))
     s.add_argument("--all", action="store_true", help="with clean: remove every compiled model too")
     s.set_defaults(func=_cmd_cache)
+    for parser in (p, *sub.choices.values()):  # before or after the command: myoforge -q check ... / check ... -q
+        _verbosity(parser, top=parser is p)
     return p
+
+
+def _verbosity(parser, top: bool) -> None:
+    # SUPPRESS on the commands: an option not given after the command keeps the value given before it
+    default = {} if top else {"default": argparse.SUPPRESS}
+    parser.add_argument("-v", "--verbose", action="count", help="more messages (the code generator's stage times)",
+                        **({"default": 0} if top else default))
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="only warnings and errors: no progress (and with check, no line per model)", **default)
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to the ``sys.stderr`` of the moment (a caller that swaps it, as pytest does, is followed)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
+def _configure_logging(verbose: int, quiet: bool) -> None:
+    """The ``myoforge`` loggers to stderr: progress records (long runs off a terminal) at INFO, the code
+    generator's stage times at DEBUG (``-v``), only warnings and errors with ``-q``."""
+    logger = logging.getLogger("myoforge")
+    for h in [h for h in logger.handlers if getattr(h, "_myoforge_cli", False)]:
+        logger.removeHandler(h)  # main() called again in one process (tests, a notebook): one handler
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", "%H:%M:%S"))
+    handler._myoforge_cli = True
+    logger.addHandler(handler)
+    logger.setLevel(logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO)
 
 
 def _runtime_errors() -> tuple:
@@ -724,6 +760,7 @@ def main(argv=None) -> int:
     from myoforge.codegen.errors import CodegenError
 
     args = build_parser().parse_args(argv)
+    _configure_logging(args.verbose, args.quiet)
     import signal
 
     if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
