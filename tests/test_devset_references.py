@@ -1,6 +1,7 @@
 """CI check on real models: kernels regenerated from 10 devset CellML files reproduce reference
 traces made by an independent path (libcellml's generated Python + SciPy Radau 1e-10; see
-tests/reference/make_devset_references.py, and the 'how' string in each .npz).
+tests/reference/make_devset_references.py, and the 'how' string in each .npz), compared as
+`myoforge verify` compares (myoforge.verify.compare).
 
 myoforge runs at rtol 1e-10, atol 1e-12 here: at 1e-8 the two self-oscillating action-potential
 models (DiFrancesco-Noble 1985, Stewart 2009) differ from the reference by 1e-5 to 9e-5 of a
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 from myoforge.runtime import Kernel, simulate
+from myoforge.verify import Reference, compare
 from conftest import compiled, devset_model
 
 REF = Path(__file__).parent / "reference" / "devset"
@@ -29,14 +31,13 @@ def test_devset_trace_matches_reference(key, backend):
 
     if backend == "cvode" and not cvode_available():
         pytest.skip("CVODE backend not built")
-    ref = np.load(REF / f"{key}.npz")
+    ref = Reference.load(REF / f"{key}.npz")
     k = Kernel(compiled(devset_model(key)))
-    assert list(k.state_names) == list(ref["state_names"])
-    r = simulate(k, t_end=float(ref["t"][-1]), t_eval=ref["t"], rtol=1e-10, atol=1e-12, backend=backend)
-    span = np.ptp(ref["states"], axis=0)
-    assert np.max(span) > 0, "a reference that does not move tests nothing"
-    # error relative to each state's range, with an absolute slack of 1e-10 for states that barely
-    # move (several of these models have states whose whole range is below 1e-12)
-    err = np.max(np.abs(r.states - ref["states"]), axis=0) / (span + 1e-10 / 1e-5)
-    worst = int(np.argmax(err))
-    assert err[worst] <= 1e-5, f"{key}: {k.state_names[worst]} off by {err[worst]:.3g} of its range ({ref['how']})"
+    assert list(k.state_names) == list(ref.state_names)
+    r = simulate(k, t_end=ref.duration, t_eval=ref.t, rtol=1e-10, atol=1e-12, backend=backend)
+    assert np.max(np.ptp(ref.states, axis=0)) > 0, "a reference that does not move tests nothing"
+    # the comparison `myoforge verify` makes, at 1e-5 of each state's range; 1e-10 absolute slack for the
+    # states that barely move (several of these models have states whose whole range is below 1e-12)
+    c = compare(r.t, k.state_names, r.states, ref, rtol=1e-5, atol=1e-10, model=key, backend=backend)
+    name, rel, err, scale, _ = c.worst(1)[0]
+    assert c.passed, f"{key}: {name} off by {rel:.3g} of its range ({err:.3g} of {scale:.3g}; {ref.how})"

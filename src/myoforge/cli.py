@@ -545,6 +545,55 @@ def _cmd_compare_force(args):
     return 0
 
 
+def _cmd_reference(args):
+    from myoforge.verify import make_reference, pair_files
+
+    src = Path(args.model)
+    pairs = pair_files(src, args.out) if src.is_dir() else [(src, Path(args.out))]
+    for model, out in pairs:
+        ref = make_reference(model, args.duration, points=args.points, values=dict(args.set), method=args.method)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        ref.save(out)
+        print(f"{out}: {ref.how}", flush=True)
+    return 0
+
+
+def _cmd_verify(args):
+    from myoforge.verify import VerifyError, pair_files, verify
+
+    src = Path(args.model)
+    if src.is_dir():
+        if args.references is None:
+            raise ValueError(f"verify {src}: a folder needs --references DIR (a reference per model, same path)")
+        pairs = pair_files(src, args.references)
+    else:
+        if args.reference is None:
+            raise ValueError(f"verify {src}: give --reference REF.npz (made by 'myoforge reference')")
+        pairs = [(src, Path(args.reference))]
+    failed = 0
+    for model, ref in pairs:
+        try:
+            c = verify(model, ref, rtol=args.rtol, atol=args.atol, backend=args.backend)
+        except VerifyError as exc:
+            if len(pairs) == 1:
+                raise
+            print(f"{model}: error: {exc}", flush=True)
+            failed += 1
+            continue
+        print(c.summary(), flush=True)
+        if not c.passed or args.table:
+            print(c.table(args.worst), flush=True)
+        if args.plot and (not c.passed or len(pairs) == 1):
+            plot = Path(args.plot)
+            if len(pairs) > 1:
+                plot = plot.with_name(f"{plot.stem}_{model.stem}{plot.suffix or '.png'}")
+            print(f"  worst state against the reference: {c.plot(plot)}")
+        failed += not c.passed
+    if len(pairs) > 1:
+        print(f"{len(pairs) - failed} of {len(pairs)} models within tolerance")
+    return 1 if failed else 0
+
+
 def _cmd_cache(args):
     from myoforge.codegen import build
 
@@ -705,6 +754,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("a", metavar="A.csv")
     s.add_argument("b", metavar="B.csv")
     s.set_defaults(func=_cmd_compare_force)
+
+    s = sub.add_parser("reference", help="write a reference trace made without myoforge's code generator")
+    s.add_argument("model", help="a CellML file, or a folder (every *.cellml under it)")
+    s.add_argument("--duration", type=_number("positive"), required=True, help="in the model's time units")
+    s.add_argument("--points", type=_number("positive", integer=True), default=401,
+                   help="equally spaced output times, ends included (default 401)")
+    s.add_argument("--method", choices=("Radau", "BDF", "LSODA"), default="Radau",
+                   help="SciPy's integrator for libCellML's generated Python (default Radau; rtol 1e-10, atol 1e-12)")
+    _settable(s)
+    s.add_argument("--out", required=True, metavar="REF.npz|DIR", help="the file (a folder for a folder of models)")
+    s.set_defaults(func=_cmd_reference)
+
+    s = sub.add_parser("verify", help="regenerate the kernels and compare their trace with a reference; exit 1 if off")
+    s.add_argument("model", help="a CellML file, or a folder (with --references)")
+    s.add_argument("--reference", default=None, metavar="REF.npz")
+    s.add_argument("--references", default=None, metavar="DIR", help="for a folder: REF at the same relative path")
+    s.add_argument("--rtol", type=_number("positive"), default=1e-4, help="of each state's range (default 1e-4)")
+    s.add_argument("--atol", type=_number("nonnegative"), default=1e-10, help="absolute slack (default 1e-10)")
+    s.add_argument("--backend", choices=("auto", "cvode", "lsoda"), default="auto")
+    s.add_argument("--worst", type=_number("positive", integer=True), default=5, help="states in the table (default 5)")
+    s.add_argument("--table", action="store_true", help="print the table of the worst states even when it passes")
+    s.add_argument("--plot", default=None, metavar="PNG", help="the worst state against the reference")
+    s.set_defaults(func=_cmd_verify)
 
     s = sub.add_parser("cache", help="show or clean the kernel cache")
     s.add_argument("action", choices=("info", "clean"))

@@ -5,21 +5,18 @@
 !!! This overwrites the stored references that CI compares myoforge against.  Run it only when a
 !!! reference itself must change (a new model, a new duration), never to make a failing test pass.
 
-How each reference is made (independent of myoforge's generator): libcellml 0.7's own Generator
-prints the model as Python (tests/libcellml_reference.py), which SciPy's Radau integrates with
-rtol 1e-10, atol 1e-12 over the duration below, dense output sampled at 401 equally spaced
-times.  None of these models has a time-dependent stimulus, so no step can straddle an edge.
-Each .npz stores t, states, state_names and a 'how' string with the versions and settings.
+How each reference is made (independent of myoforge's generator): `myoforge reference`'s code
+(myoforge.verify.make_reference): libcellml 0.7's own Generator prints the model as Python, which
+SciPy's Radau integrates with rtol 1e-10, atol 1e-12 over the duration below, sampled at 401 equally
+spaced times.  None of these models has a time-dependent stimulus.  Each .npz stores t, states,
+state_names, the settings and a 'how' string with the versions.  (The stored files were made with
+this script's earlier, equivalent code; test_verify checks that make_reference reproduces one.)
 """
 from __future__ import annotations
 
 import glob
-import hashlib
 import sys
-import time
 from pathlib import Path
-
-import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -50,28 +47,13 @@ def model_path(key: str) -> Path:
 
 
 def make(key: str) -> None:
-    import libcellml
-    import scipy
-    from scipy.integrate import solve_ivp
-
-    from libcellml_reference import LibcellmlModel
+    from myoforge.verify import make_reference
 
     path = model_path(key)
-    m = LibcellmlModel(path)
-    duration = MODELS[key]
-    t = np.linspace(0.0, duration, N_OUT)
-    t0 = time.process_time()
-    sol = solve_ivp(m.rates, (0.0, duration), m.y0, method="Radau", rtol=RTOL, atol=ATOL, t_eval=t)
-    cpu = time.process_time() - t0
-    if sol.status != 0:
-        raise SystemExit(f"{key}: Radau failed: {sol.message}")
-    how = (f"libcellml {libcellml.versionString()} generated Python, scipy {scipy.__version__} Radau "
-           f"rtol {RTOL} atol {ATOL}, t in [0, {duration}] at {N_OUT} points; file {path.name} sha256 "
-           f"{hashlib.sha256(path.read_bytes()).hexdigest()}; {cpu:.1f} s CPU")
+    ref = make_reference(path, MODELS[key], points=N_OUT, method="Radau", rtol=RTOL, atol=ATOL)
     OUT.mkdir(exist_ok=True)
-    np.savez_compressed(OUT / f"{key}.npz", t=t, states=sol.y.T, state_names=np.array(m.state_names),
-                        how=np.array(how))
-    print(f"{key}: {how}", flush=True)
+    ref.save(OUT / f"{key}.npz")
+    print(f"{key}: {ref.how}", flush=True)
 
 
 if __name__ == "__main__":
