@@ -72,3 +72,30 @@ class DamagedFileError(RuntimeErrorBase, ValueError):
     no longer matches), or is not a file myoforge wrote.  A damaged MURF-cache entry is run again; a damaged
     checkpoint must be removed (run without ``--resume``, or delete it).
     """
+
+
+class SeriesError(IntegrationError):
+    """A step of :meth:`.mechanics.Mechanics.quasi_static_series` failed; ``forces`` and ``solution`` hold
+    the steps before it, ``step`` is the one that failed."""
+
+    def __init__(self, message, forces, solution, step):
+        super().__init__(message)
+        self.forces, self.solution, self.step = forces, solution, step
+
+
+class FitError(RuntimeErrorBase, ValueError):
+    """A fit that cannot be set up as asked; the message names the option or variable."""
+
+
+class SensitivityError(RuntimeErrorBase, ValueError):
+    """A sensitivity that cannot be computed as asked; the message says which and why."""
+
+
+class ConfigError(RuntimeErrorBase, ValueError):
+    """A muscle configuration (TOML) that cannot be used as written; the message names the file, the key
+    and the reason."""
+
+
+class FibreGrowthError(RuntimeErrorBase, ValueError):
+    """The muscle's fibres cannot be grown as configured (seeds outside the mesh, a growth that does not
+    reach the ends); the message says which fibre and why."""

@@ -24,11 +24,8 @@ from typing import Mapping
 import numpy as np
 
 from .cell import simulate
+from .errors import FitError  # noqa: F401 - importable from here too
 from .kernels import Kernel
-
-
-class FitError(ValueError):
-    """A fit that cannot be set up as asked; the message names the option or variable."""
 
 
 @dataclass

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sps
 from scipy.sparse.linalg import splu
 
-from .errors import IntegrationError
+from .errors import IntegrationError, SeriesError  # noqa: F401 - SeriesError re-exported
 from .fem import (GAUSS3_W, GAUSS3_X, VTK_HEX27, HexMesh, box_mesh, gauss_points, read_mesh,  # noqa: F401 - re-exported
                    tensor_basis, with_corners)
 from .progress import Progress
@@ -177,14 +177,6 @@ def _material_numpy(mat: MuscleMaterial, F, p, a0, A1, A2):
 
 
 # -- the problem ---------------------------------------------------------------
-
-class SeriesError(IntegrationError):
-    """A step of :meth:`Mechanics.quasi_static_series` failed; ``forces`` and ``solution`` hold the steps before it."""
-
-    def __init__(self, message, forces, solution, step):
-        super().__init__(message)
-        self.forces, self.solution, self.step = forces, solution, step
-
 
 @dataclass
 class Solution:

@@ -32,13 +32,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import SensitivityError  # noqa: F401 - importable from here too
 from .protocols import Builtin
 
 METHODS = ("simultaneous", "staggered")
-
-
-class SensitivityError(ValueError):
-    """A sensitivity that cannot be computed as asked; the message says which and why."""
 
 
 def sensitivities_available() -> bool:

@@ -44,14 +44,11 @@ from pathlib import Path
 import numpy as np
 
 from .fibres import FibreGrowthError, Fibres, grow_fibres
+from ..errors import ConfigError  # noqa: F401 - importable from here too
 from ..fem import read_mesh
 from .geometry import (Compartment, MuscleMesh, TAParameters, boundary_seed_elements, muscle_from_file,
                        tibialis_anterior_mesh)
 from .motor_units import MotorUnits, Weighting, assign_motor_units, motor_unit_sizes, slow_unit_count
-
-
-class ConfigError(ValueError):
-    pass
 
 
 def read_toml(path) -> tuple[str, dict]:

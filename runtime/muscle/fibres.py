@@ -34,14 +34,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import FibreGrowthError  # noqa: F401 - importable from here too
 from ..fem import tensor_basis
 from .geometry import Compartment, MuscleMesh, face_local_nodes
 
 _CORNERS = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], dtype=float)
-
-
-class FibreGrowthError(ValueError):
-    pass
 
 
 @dataclass
