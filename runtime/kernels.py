@@ -59,29 +59,47 @@ def load_module_file(path):
 def compile_in_child(cellml, roles=None, parameter_file=None, where: str = "", require_roles=()) -> str:
     """Compile a CellML file through the code generator's cache in a child process; returns the module file.
 
-    The runtime process itself then never imports the code generator (nor sympy, nor libcellml): the
-    child runs ``myoforge compile``, whose one-line error becomes a :class:`ModelNotFoundError`."""
-    import subprocess
-    import sys
+    The child calls :func:`myoforge.codegen.compile_model` (:func:`_compile_job`), so the runtime process
+    itself never imports the code generator (nor sympy, nor libcellml), and a crash of a library in the
+    child cannot take the run down. A refusal comes back as a :class:`ModelRoleError` (a required role is
+    not declared: found before the C compile) or a :class:`ModelNotFoundError` with the generator's message."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
-    cmd = [sys.executable, "-m", "myoforge", "compile", str(cellml)]
-    for role, name in (roles or {}).items():
-        cmd += ["--role", f"{role}={name}"]
-    if parameter_file:
-        cmd += ["--parameter-file", str(parameter_file)]
-    for role in require_roles:  # a missing one is refused before the C compile
-        cmd += ["--require-role", role]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        message = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
-        import re
+    prefix = f"{where}{': ' if where else ''}"
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        try:
+            kind, value = pool.submit(_compile_job, str(cellml), dict(roles or {}),
+                                      None if parameter_file is None else str(parameter_file),
+                                      tuple(require_roles)).result()
+        except BrokenProcessPool:
+            raise ModelNotFoundError(f"{prefix}compiling {cellml} failed: the compiling process died") from None
+    if kind == "ok":
+        return value
+    import re
 
-        missing = re.search(r"declares no '(\w+)' role", message)
-        if missing:  # refused before the C compile (compile --require-role): the runtime's role error
-            raise ModelRoleError(f"{where}{': ' if where else ''}{cellml}", missing.group(1),
-                                 notes=[message.removeprefix("myoforge: error: ")])
-        raise ModelNotFoundError(f"{where}{': ' if where else ''}compiling {cellml} failed: {message}")
-    return proc.stdout.strip().splitlines()[-1]
+    missing = re.search(r"declares no '(\w+)' role", value)
+    if kind == "missing_role" and missing:  # refused before the C compile: the runtime's role error
+        raise ModelRoleError(f"{prefix}{cellml}", missing.group(1), notes=[value])
+    raise ModelNotFoundError(f"{prefix}compiling {cellml} failed: {value}")
+
+
+def _compile_job(cellml: str, roles: dict, parameter_file, require_roles) -> tuple[str, str]:
+    """In the child: the code generator's API. ``("ok", module file)`` or ``(kind, message)`` (plain strings,
+    so that nothing the generator raises has to be unpickled by the runtime)."""
+    from myoforge.codegen import compile_model
+    from myoforge.codegen.errors import CodegenError, MissingRoleError
+
+    # the roles as the command line's --role gives them (one source), so the cache entry is the same one
+    sources = [("--role", roles)] if roles else []
+    try:
+        module = compile_model(cellml, parameter_file=parameter_file, roles=sources, require_roles=require_roles)
+    except MissingRoleError as exc:
+        return "missing_role", str(exc)
+    except (CodegenError, OSError, ValueError) as exc:
+        return "error", str(exc)
+    return "ok", module.__file__
 
 
 # variable names read as a membrane potential, best first (display only: Kernel.membrane_potential_choice)

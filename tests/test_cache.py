@@ -299,6 +299,32 @@ def test_a_cache_hit_imports_neither_sympy_nor_libcellml(tmp_path):
     assert hit == "[]"
 
 
+def test_the_runtime_compiles_through_the_generators_api_in_a_child(tmp_path):
+    """compile_in_child (a [murf] fast_model file) builds a cold model with the generator's API in a child
+    process: the runtime process imports neither sympy nor libcellml, the entry is the one `myoforge compile`
+    makes, and a generator's refusal comes back as the runtime's error with the generator's message."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from myoforge.runtime.kernels import compile_in_child; "
+            "print(compile_in_child(sys.argv[1])); "
+            "print(sorted(m for m in ('sympy', 'libcellml', 'myoforge.codegen') if m in sys.modules))")
+    env = dict(os.environ, MYOFORGE_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code, str(MODEL)], env=env, capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    assert out[-1] == "[]"
+    cli = subprocess.run([sys.executable, "-m", "myoforge", "compile", str(MODEL)], env=env, capture_output=True,
+                         text=True, check=True).stdout.splitlines()
+    assert out[-2] == cli[-1] and Path(cli[-1]).is_file()
+    bad = tmp_path / "bad.cellml"
+    bad.write_text("<model")
+    from myoforge.runtime.errors import ModelNotFoundError
+    from myoforge.runtime.kernels import compile_in_child
+
+    with pytest.raises(ModelNotFoundError, match=r"cfg: \[murf\] fast_model: compiling .*bad.cellml failed: .*bad.cellml"):
+        compile_in_child(bad, where="cfg: [murf] fast_model")
+
+
 def test_a_read_only_cache_serves_what_it_holds_and_a_build_names_the_fix(tmp_path, monkeypatch):
     """A cache on a read-only file system (a shared or packaged cache) used to be unusable even for models it
     held ('[Errno 30] ... <key>.lock'): the lock is taken only to build."""
