@@ -142,6 +142,9 @@ def simulate(
     sensitivities=None,
     sensitivity_method: str = "simultaneous",
     sensitivity_error_control: bool = True,
+    pre: int = 0,
+    limit_cycle: float | bool = False,
+    pre_period: float | None = None,
 ) -> CellResult:
     """Integrate one cell of ``kernel`` (a :class:`Kernel`, module or bundled name).
 
@@ -204,6 +207,16 @@ def simulate(
         CVODES' corrector for the sensitivities, ``"simultaneous"`` or
         ``"staggered"``, and whether they take part in the local error test
         (default yes: their accuracy is then controlled as the states' is).
+    pre, limit_cycle, pre_period:
+        Pre-pacing (Myokit's ``pre``): before the recorded run, the protocol's first period
+        ``[t0, t0 + P]`` is run ``pre`` times, each from the previous one's final state, and the recorded
+        run starts from the last (time is not advanced). ``P`` is ``pre_period``, or the period of the
+        inputs' protocols and the model's own periodic switches (an open pulse train, a stimulus written
+        with ``floor``/``rem``); a run whose protocols are not periodic needs ``pre_period``.
+        ``limit_cycle=True`` (or a tolerance, default 1e-6) repeats the period until every state changes
+        over one period by at most ``tol * |y| + atol``, at most ``pre`` periods (default 1000); a cycle
+        not reached in that many warns. ``result.stats["pre_pacing"]`` says how many periods were run,
+        their length and the last period's largest change relative to each state's tolerance.
     """
     if not isinstance(kernel, Kernel):
         kernel = Kernel(kernel)
@@ -247,6 +260,15 @@ def simulate(
 
     edges = _segments(kernel, p, t0, t_end, proto_list, t_eval)
     _check_start(kernel, t0, y, p, proto_list)
+    pacing = None
+    if pre or limit_cycle:
+        if sensitivities is not None:
+            raise ValueError("sensitivities with pre-pacing would leave out how the pre-paced state depends on the "
+                             "parameters: pre-pace first (simulate(..., pre=N)) and start from its final state")
+        y, pacing = _pre_pace(kernel, y, p, inputs, t0, pre, limit_cycle, pre_period, proto_list, atol_v,
+                              dict(rtol=rtol, atol=atol, error_control=error_control, max_step=max_step,
+                                   max_steps_per_segment=max_steps_per_segment, backend=backend,
+                                   cvode_options=cvode_options))
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     sens = None
@@ -284,6 +306,8 @@ def simulate(
         states_out, stats, backend = _integrate(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, max_step,
                                                 max_steps_per_segment, reporter, options, sens, backend, chosen)
     stats["backend"] = backend
+    if pacing is not None:
+        stats["pre_pacing"] = pacing
     stats["cpu_seconds"] = _time.process_time() - cpu0
     stats["wall_seconds"] = _time.perf_counter() - wall0
 
@@ -296,6 +320,82 @@ def simulate(
         result.sensitivity_names = sens.names
         result.state_sensitivities = sens.s_out
     return result
+
+
+MAX_PRE_PERIODS = 1000
+"""The most periods ``limit_cycle`` runs when ``pre`` does not say."""
+
+
+def pacing_period(kernel, proto_list, p) -> float:
+    """The period of a run's protocols: every input's (an open pulse train's period, a built-in equation's
+    periodic switches) and the model's own periodic switches, which must agree; ValueError where none is
+    periodic, or where they differ."""
+    from .protocols import OpenPulseTrain
+
+    periods, aperiodic = [], []
+    _, periodic = kernel.module.time_breakpoints(np.ascontiguousarray(p, float))
+    owners = np.asarray(kernel.module.PERIODIC_BREAKPOINT_OWNERS, dtype=int)
+    finite_owners = np.asarray(kernel.module.TIME_BREAKPOINT_OWNERS, dtype=int)
+    sources = [(-1, "the model's own equations")] + [(k, kernel.input_names[k]) for k in range(len(proto_list))]
+    for owner, what in sources:
+        pr = proto_list[owner] if owner >= 0 else None
+        if pr is not None and not isinstance(pr, Builtin):
+            if isinstance(pr, OpenPulseTrain):
+                periods.append((float(pr.period), f"{what}'s pulse train"))
+            elif not isinstance(pr, Constant):
+                aperiodic.append(f"{what} ({type(pr).__name__})")
+            continue
+        periods += [(float(per), f"{what}'s periodic switch") for off, per in periodic[owners == owner]]
+        if np.any(finite_owners == owner):
+            aperiodic.append(f"{what} (switches at fixed times)")
+    if aperiodic:
+        raise ValueError(f"{kernel.name}: pre-pacing needs a periodic protocol, and {', '.join(aperiodic)} is not: "
+                         "give the period (pre_period=..., --pace-period) to repeat [t0, t0 + period] as it is")
+    if not periods:
+        raise ValueError(f"{kernel.name}: nothing in this run is periodic (no pulse train, no periodic switch): "
+                         "give the period to pre-pace over (pre_period=..., --pace-period)")
+    first = periods[0][0]
+    for per, what in periods[1:]:
+        if abs(per - first) > 1e-12 * max(abs(first), 1.0):
+            raise ValueError(f"{kernel.name}: the protocols' periods differ ({periods[0][1]} {first:g}, {what} "
+                             f"{per:g}): give the period to pre-pace over (pre_period=..., --pace-period)")
+    return first
+
+
+def _pre_pace(kernel, y, p, inputs, t0, pre, limit_cycle, pre_period, proto_list, atol_v, options):
+    """Run ``[t0, t0 + P]`` repeatedly from ``y``; returns the final state and what was done."""
+    if isinstance(pre, bool) or int(pre) != pre or pre < 0:
+        raise ValueError(f"pre must be a whole number of periods >= 0, got {pre!r}")
+    tol = None
+    if limit_cycle is not False and limit_cycle is not None:
+        tol = 1e-6 if limit_cycle is True else float(limit_cycle)
+        if not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"limit_cycle must be True or a positive tolerance, got {limit_cycle!r}")
+    if pre_period is not None:
+        _check_number("pre_period", pre_period, positive=True)
+        period = float(pre_period)
+    else:
+        period = pacing_period(kernel, proto_list, p)
+    n_max = int(pre) if pre else (MAX_PRE_PERIODS if tol is not None else 0)
+    change, k = None, 0
+    for k in range(1, n_max + 1):
+        r = simulate(kernel, t0=t0, t_end=t0 + period, t_eval=[t0, t0 + period], inputs=inputs, y0=y,
+                     parameters=p, **options)
+        y_new = r.states[-1].copy()
+        if tol is not None:
+            # the largest change over the period, in units of each state's tolerance (<= 1: converged)
+            change = float(np.max(np.abs(y_new - y) / (tol * np.abs(y_new) + atol_v)))
+        y = y_new
+        if change is not None and change <= 1.0:
+            break
+    converged = None if tol is None else bool(change is not None and change <= 1.0)
+    if converged is False:
+        warnings.warn(f"{kernel.name}: no limit cycle within {n_max} periods of {period:g} "
+                      f"{kernel.units.get(kernel.voi_name, '')} (the last period changed a state by {change:.3g} "
+                      f"of its tolerance {tol:g} * |y| + atol); the run starts from the last state",
+                      stacklevel=3)
+    return y, {"periods": k, "period": period, "tolerance": tol, "converged": converged,
+               "last_change": change}
 
 
 def _check_start(kernel, t0, y, p, proto_list):

@@ -312,9 +312,19 @@ def _cmd_simulate_cell(args):
     dt_out = args.dt_out or args.duration / 20000.0
     result = simulate(kernel, args.duration, dt_out=dt_out, inputs=inputs, rtol=args.rtol,
                       atol=args.atol, max_step=args.max_step, backend=args.backend, progress=not args.quiet,
-                      sensitivities=args.sensitivity or None, parameters=values or None)
+                      sensitivities=args.sensitivity or None, parameters=values or None, pre=args.pre_pace,
+                      limit_cycle=args.limit_cycle if args.limit_cycle is not None else False,
+                      pre_period=args.pace_period)
     a2 = kernel.roles.get("crossbridge_a2", {}).get("name")
     print(result.summary(extra=a2))
+    pacing = result.stats.get("pre_pacing")
+    if pacing:
+        unit = kernel.units.get(kernel.voi_name, "")
+        line = f"pre-paced {pacing['periods']} period(s) of {pacing['period']:g} {unit}"
+        if pacing["converged"] is not None:
+            line += (f"; limit cycle {'reached' if pacing['converged'] else 'NOT reached'} (tolerance "
+                     f"{pacing['tolerance']:g}: the last period changed a state by {pacing['last_change']:.3g} of it)")
+        print(line)
     if args.sensitivity:
         v = kernel.membrane_potential() or kernel.state_names[0]
         for name in args.sensitivity:
@@ -660,6 +670,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "saved in --save out.npz")
     _roles(s)
     _settable(s)
+    s.add_argument("--pre-pace", type=_number("nonnegative", integer=True), default=0, metavar="N",
+                   help="run the protocol's first period N times first and start from the final state "
+                        "(with --limit-cycle: at most N periods, default 1000)")
+    s.add_argument("--limit-cycle", type=_number("positive"), nargs="?", const=1e-6, default=None, metavar="TOL",
+                   help="pre-pace until no state changes over a period by more than TOL * |y| + atol (default 1e-6)")
+    s.add_argument("--pace-period", type=_number("positive"), default=None, metavar="P",
+                   help="the period to pre-pace over (default: the protocol's own)")
     s.set_defaults(func=_cmd_simulate_cell)
 
     s = sub.add_parser("simulate-fibre", help="simulate one fibre (1D bidomain, operator splitting)")
