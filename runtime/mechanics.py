@@ -538,8 +538,8 @@ class Mechanics:
     def write_vtu(self, path, u=None, p=None):
         """Reference mesh with displacement, pressure (at the corner nodes, interpolated to all nodes),
         and per-element means of the fibre stretch, the fibre Cauchy stress sigma_f and its active part,
-        for ParaView (meshio)."""
-        import meshio
+        for ParaView (:mod:`.vtk`)."""
+        from .vtk import write_hex27
 
         m = self.mesh
         u = np.zeros((m.n_nodes, 3)) if u is None else u
@@ -552,14 +552,12 @@ class Mechanics:
         p_node = np.zeros(m.n_nodes)
         p_node[m.elements] = np.einsum("ab,eb->ea", N1n, p[m.corners])
         w = self.wdet / self.wdet.sum(axis=1, keepdims=True)
-        cells = [("hexahedron27", m.elements[:, VTK_HEX27])]
         active = fibre_stress(self.material, lam, self.A1, self.A2)[2]
-        cell_data = {"fibre_stretch": [np.sum(w * lam, axis=1)], "fibre_stress": [np.sum(w * sig, axis=1)],
-                     "active_stress": [np.sum(w * active, axis=1)]}
+        cell_data = {"fibre_stretch": np.sum(w * lam, axis=1), "fibre_stress": np.sum(w * sig, axis=1),
+                     "active_stress": np.sum(w * active, axis=1)}
         if m.labels is not None:
-            cell_data["label"] = [np.asarray(m.labels)]
-        mesh = meshio.Mesh(m.nodes, cells, point_data={"displacement": u, "pressure": p_node}, cell_data=cell_data)
-        mesh.write(path)
+            cell_data["label"] = np.asarray(m.labels)
+        write_hex27(path, m.nodes, m.elements, {"displacement": u, "pressure": p_node}, cell_data)
 
     def reaction_force(self, u, p, nodes):
         """The vector sum of the residual (internal force) at the given constrained nodes, i.e. the

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..fem import VTK_HEX27, HexMesh, read_mesh, tensor_basis, with_corners
+from ..fem import HexMesh, read_mesh, tensor_basis, with_corners
 
 # local node index b = i + 3 j + 9 k of the 27-node element at xi = (i, j, k) / 2
 _LOCAL = np.array([[i, j, k] for k in range(3) for j in range(3) for i in range(3)])
@@ -121,8 +121,6 @@ class MuscleMesh:
     def write_vtu(self, path):
         """The mesh with per-element compartment index, fibre xi direction and seed face (what
         :func:`muscle_from_file` reads back) and the fibre direction at the element centre."""
-        import meshio
-
         m = self.mesh
         centre = np.array([[0.5, 0.5, 0.5]])
         _, dN = tensor_basis(centre, 2)
@@ -138,9 +136,10 @@ class MuscleMesh:
         sface = np.zeros(len(m.elements), dtype=np.int64)
         for c, cp in enumerate(self.compartments):
             fxi[comp == c], sface[comp == c] = cp.fibre_xi, cp.seed_face
-        cells = [("hexahedron27", m.elements[:, VTK_HEX27])]
-        meshio.Mesh(m.nodes, cells, cell_data={"compartment": [comp], "fibre_xi": [fxi], "seed_face": [sface],
-                                               "fibre_direction": [fx]}).write(path)
+        from ..vtk import write_hex27
+
+        write_hex27(path, m.nodes, m.elements,
+                    cell_data={"compartment": comp, "fibre_xi": fxi, "seed_face": sface, "fibre_direction": fx})
 
 
 # -- the generated Tibialis-Anterior-like muscle -------------------------------------------------

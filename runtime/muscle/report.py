@@ -17,7 +17,7 @@ def write_fibres_vtu(path, fibres: Fibres, units: MotorUnits | None = None, comp
     """Fibres as VTK lines (one cell per segment between consecutive grid points), with cell data
     fibre id, compartment, and (given units) motor unit (1-based) and type (0 fast, 1 slow); the
     grid points carry the fibre id and the arc length from the seed."""
-    import meshio
+    from ..vtk import write_lines
 
     cells, fid = [], []
     arc = np.zeros(len(fibres.x))
@@ -30,14 +30,14 @@ def write_fibres_vtu(path, fibres: Fibres, units: MotorUnits | None = None, comp
             arc[a + 1:b] = np.cumsum(np.linalg.norm(np.diff(fibres.x[a:b], axis=0), axis=1))
     seg = np.concatenate(cells) if cells else np.zeros((0, 2), dtype=np.int64)
     fid = np.concatenate(fid) if fid else np.zeros(0, dtype=np.int64)
-    cell_data = {"fibre": [fid], "compartment": [fibres.compartment[fid]]}
+    cell_data = {"fibre": fid, "compartment": fibres.compartment[fid]}
     point_fibre = np.repeat(np.arange(len(fibres)), fibres.counts())
     point_data = {"fibre": point_fibre, "arc_length": arc}
     if units is not None:
-        cell_data["motor_unit"] = [units.fibre_unit[fid] + 1]
-        cell_data["slow"] = [units.slow[units.fibre_unit[fid]].astype(np.int64)]
+        cell_data["motor_unit"] = units.fibre_unit[fid] + 1
+        cell_data["slow"] = units.slow[units.fibre_unit[fid]].astype(np.int64)
         point_data["motor_unit"] = units.fibre_unit[point_fibre] + 1
-    meshio.Mesh(fibres.x, [("line", seg)], point_data=point_data, cell_data=cell_data).write(path)
+    write_lines(path, fibres.x, seg, point_data, cell_data)
 
 
 def _perpendicular_spacing(fibres: Fibres, comp: int):

@@ -306,45 +306,33 @@ class ParaViewSeries:
         self.entries = []
 
     def __call__(self, t, u, p, g2, pts2, F):
-        import meshio
-
         if abs(t / self.every - round(t / self.every)) > 1e-9:
             return
-        from ..fem import VTK_HEX27
+        from ..vtk import write_hex27, write_points
 
         mech = self.wm.mechanics
         m = mech.mesh
         w = mech.wdet / mech.wdet.sum(axis=1, keepdims=True)
         tag = f"{int(round(t)):06d}"
         mesh_file = self.folder / f"muscle_{tag}.vtu"
-        meshio.Mesh(m.nodes + u, [("hexahedron27", m.elements[:, VTK_HEX27])],
-                    point_data={"displacement": u},
-                    cell_data={"A2_normalised": [np.sum(w * g2, axis=1)]}).write(mesh_file)
+        write_hex27(mesh_file, m.nodes + u, m.elements, {"displacement": u}, {"A2_normalised": np.sum(w * g2, axis=1)})
         # the force vector, as a point on the distal face's centroid carrying it (ParaView: Glyph)
         centre = m.nodes[self.wm.distal].mean(axis=0, keepdims=True)
-        meshio.Mesh(centre, [("vertex", np.array([[0]]))],
-                    point_data={"force_N": np.asarray(F, dtype=float).reshape(1, 3)}).write(
-            self.folder / f"force_{tag}.vtu")
+        write_points(self.folder / f"force_{tag}.vtu", centre, {"force_N": np.asarray(F, dtype=float).reshape(1, 3)})
         pts_file = self.folder / f"points_{tag}.vtu"
-        n = len(self.fibres.x)
-        meshio.Mesh(self.fibres.x, [("vertex", np.arange(n).reshape(-1, 1))],
-                    point_data={"A2_normalised": np.asarray(pts2, dtype=float)}).write(pts_file)
+        write_points(pts_file, self.fibres.x, {"A2_normalised": np.asarray(pts2, dtype=float)})
         self.entries.append((t, mesh_file.name, pts_file.name))
 
     def finish(self) -> Path:
-        from ..io import atomic_write
+        from ..vtk import write_pvd
 
-        lines = ['<?xml version="1.0"?>', '<VTKFile type="Collection" version="0.1">', "  <Collection>"]
         # every file in the folder, so a resumed run lists the steps written before the interruption too
-        found = sorted(self.folder.glob("muscle_*.vtu"))
-        for f in found:
+        datasets = []
+        for f in sorted(self.folder.glob("muscle_*.vtu")):
             tag = f.stem.split("_")[1]
-            for part, name in enumerate((f.name, f"points_{tag}.vtu", f"force_{tag}.vtu")):
-                lines.append(f'    <DataSet timestep="{int(tag)}" part="{part}" file="{name}"/>')
-        lines += ["  </Collection>", "</VTKFile>", ""]
-        path = self.folder / "muscle.pvd"
-        atomic_write(path, lambda f: f.write("\n".join(lines)), text=True)
-        return path
+            datasets += [(int(tag), part, name)
+                         for part, name in enumerate((f.name, f"points_{tag}.vtu", f"force_{tag}.vtu"))]
+        return write_pvd(self.folder / "muscle.pvd", datasets)
 
 
 def load_configuration(path):
