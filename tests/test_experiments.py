@@ -11,7 +11,7 @@ import pytest
 
 from myoforge.runtime.muscle.config import ConfigError, _toml
 from myoforge.runtime.muscle.study import (dump_toml, fluctuation, inflection_times, load_study, onset_time,
-                                           run_study)
+                                           read_record, run_study)
 
 HERE = Path(__file__).parent
 ROOT = HERE.parent
@@ -219,3 +219,25 @@ def test_a_shared_murf_is_the_murf_each_unit_would_run_alone():
             a1, a2 = alone.advance(t0, t0 + 10.0, [spikes[u]])
             assert np.array_equal(a1[0], A1[u]) and np.array_equal(a2[0], A2[u]), (u, t0)
     assert not np.array_equal(together[1][1][0], together[1][1][2])   # the pulse at 12 ms made a difference
+
+
+def test_study_command_runs_an_experiment_file_and_reads_finished_runs_back(tmp_path, capsys):
+    from myoforge.cli import main
+
+    base = BASE.replace("duration_ms = 100.0", "duration_ms = 20.0").replace("t_phys_ms = 50.0", "t_phys_ms = 10.0")
+    path = _study(tmp_path, '[[runs]]\nlabel = "3 units"\n[[runs]]\nlabel = "4 units"\n'
+                            'set = { "motor_units.count" = 4 }\n', base)
+    out = tmp_path / "out"
+    assert main(["study", str(path), "--out", str(out), "--only", "4 units", "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "4 units, seed 1: running" in text and "not run (--only): 3 units seed 1" in text
+    assert main(["study", str(path), "--out", str(out), "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "4 units, seed 1: running" not in text and "3 units, seed 1: running" in text   # finished: read back
+    rows = {ln.split()[0] + " " + ln.split()[1]: ln.split() for ln in text.splitlines() if " units " in ln
+            and ln.split()[2] == "1"}
+    for label in ("3 units", "4 units"):
+        rec = read_record(out / label.replace(" ", "_") / "seed1")
+        assert float(rows[label][3]) == pytest.approx(rec.force.max(), rel=1e-3)
+    assert main(["study", str(path), "--out", str(out), "--only", "5 units"]) == 2
+    assert "--only '5 units'" in capsys.readouterr().err

@@ -539,6 +539,32 @@ def _cmd_simulate_muscle(args):
     return 0
 
 
+def _cmd_study(args):
+    from myoforge.runtime.muscle.study import load_study, r_squared, run_study
+
+    study = load_study(args.experiment)
+    if args.only:
+        labels = [r.label for r in study.runs]
+        unknown = [o for o in args.only if o not in labels]
+        if unknown:
+            raise ValueError(f"--only {unknown[0]!r}: {args.experiment} has the runs {', '.join(map(repr, labels))}")
+    out = Path(args.out)
+    print(f"[{study.section}] {study.title}: {len(study.runs)} run(s) x {len(study.seeds)} seed(s) -> {out}",
+          flush=True)
+    records = run_study(study, out, murf_cache=args.murf_cache or out / "murf_cache", processes=args.processes,
+                        progress=not args.quiet, only=args.only or None,
+                        log=lambda line: print(line, flush=True))
+    print(f"{'run':28s} {'seed':>4s} {'peak |F| (N)':>12s} {'at (ms)':>8s} {'R^2 (eq. 5.2)':>13s}  folder")
+    for label, by_seed in records.items():
+        for seed, r in by_seed.items():
+            i = int(np.argmax(r.force))
+            print(f"{label:28s} {seed:4d} {r.force[i]:12.4g} {r.t[i]:8.4g} {r_squared(r.t, r.force):13.4f}  {r.folder}")
+    missing = [(r.label, seed) for r in study.runs for seed in study.seeds if seed not in records.get(r.label, {})]
+    if missing:
+        print(f"not run (--only): {', '.join(f'{lab} seed {sd}' for lab, sd in missing)}")
+    return 0
+
+
 def _cmd_compare_force(args):
     from myoforge.runtime.muscle.force import polyfit6, read_force_csv, rms_difference
 
@@ -747,6 +773,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="read and write MURF intervals here, so that runs with the same firing histories "
                         "(e.g. the same recruitment on another mesh) reuse them")
     s.set_defaults(func=_cmd_simulate_muscle)
+
+    s = sub.add_parser("study", help="run an experiment file: several whole-muscle runs over seeds (docs/experiments/)")
+    s.add_argument("experiment", metavar="EXPERIMENT.toml")
+    s.add_argument("--out", required=True, metavar="DIR", help="one folder per run and seed: DIR/<label>/seed<k>/")
+    s.add_argument("--only", action="append", default=[], metavar="LABEL", help="run only this run (repeatable)")
+    s.add_argument("--processes", type=_number("positive", integer=True), default=None,
+                   help="worker processes for the MURFs (default: [murf] processes, else 1)")
+    s.add_argument("--murf-cache", default=None, metavar="DIR", help="shared MURF intervals (default DIR/murf_cache)")
+    s.set_defaults(func=_cmd_study)
 
     s = sub.add_parser("fit", help="least-squares fit of parameters to target traces (sensitivity Jacobian)")
     s.add_argument("model", help="bundled model name or a CellML file")
