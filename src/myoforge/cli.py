@@ -565,6 +565,28 @@ def _cmd_study(args):
     return 0
 
 
+def _cmd_run(args):
+    from myoforge.sedml import run, run_archive, write_log
+
+    source = args.input or args.file
+    if source is None:
+        raise ValueError("run: give a SED-ML file or a COMBINE archive (myoforge run FILE, or -i ARCHIVE)")
+    source = Path(source)
+    out = Path(args.output or (source.with_suffix("") if source.suffix else source.parent / "out"))
+    out.mkdir(parents=True, exist_ok=True)
+    logs = run_archive(source, out) if source.suffix.lower() in (".omex", ".zip") else [run(source, out)]
+    log = write_log(logs, out)
+    for g in logs:
+        print(f"{g['location']}: {g['status']} ({g['seconds']:.2f} s)")
+        for section in ("tasks", "outputs"):
+            for k, v in g[section].items():
+                print(f"  {section[:-1]} {k}: {v['status']}" + (f" ({v['reason']})" if "reason" in v else ""))
+        for k, v in g["skipped"].items():
+            print(f"  not executed: {k}: {v}")
+    print(f"results in {out}, log {log}")
+    return 0 if all(g["status"] == "SUCCEEDED" for g in logs) else 1
+
+
 def _cmd_compare_force(args):
     from myoforge.runtime.muscle.force import polyfit6, read_force_csv, rms_difference
 
@@ -782,6 +804,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="worker processes for the MURFs (default: [murf] processes, else 1)")
     s.add_argument("--murf-cache", default=None, metavar="DIR", help="shared MURF intervals (default DIR/murf_cache)")
     s.set_defaults(func=_cmd_study)
+
+    s = sub.add_parser("run", help="run a SED-ML experiment or a COMBINE/OMEX archive (BioSimulators' -i/-o)")
+    s.add_argument("file", nargs="?", default=None, metavar="FILE.sedml|ARCHIVE.omex")
+    s.add_argument("-i", "--archive", dest="input", default=None, metavar="ARCHIVE", help="the experiment (as -i)")
+    s.add_argument("-o", "--out-dir", dest="output", default=None, metavar="OUTDIR",
+                   help="reports (CSV), plots (PNG) and log.yaml (default: beside the file, without its suffix)")
+    s.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("fit", help="least-squares fit of parameters to target traces (sensitivity Jacobian)")
     s.add_argument("model", help="bundled model name or a CellML file")
