@@ -117,6 +117,33 @@ def test_an_archive_round_trip_gives_the_same_report(tmp_path):
     assert (tmp_path / "omex" / "experiment.sedml" / "report.csv").read_text() == a
 
 
+SCAN = ('<repeatedTask id="scan" range="r" resetModel="true"><listOfRanges><vectorRange id="r">'
+        '<value>15</value><value>20</value><value>25</value></vectorRange></listOfRanges><listOfChanges>'
+        f'<setValue target="{X.format(c="parameters", v="efficiency")}" modelReference="m" range="r">'
+        '<math xmlns="http://www.w3.org/1998/Math/MathML"><ci>r</ci></math></setValue></listOfChanges>'
+        '<listOfSubTasks><subTask order="1" task="task"/></listOfSubTasks></repeatedTask>')
+
+
+def test_a_parameter_scan_gives_one_column_per_value_as_the_api_does(tmp_path):
+    text = sedml(extra_tasks=SCAN).replace('taskReference="task"/></listOfVariables>\n      <math xmlns='
+                                           '"http://www.w3.org/1998/Math/MathML"><ci>v</ci>',
+                                           'taskReference="scan"/></listOfVariables>\n      <math xmlns='
+                                           '"http://www.w3.org/1998/Math/MathML"><ci>v</ci>')
+    assert text.count('taskReference="scan"') == 1  # M_cl of the scan; time and 2 P_tetR of the plain task
+    path = folder(tmp_path, text)
+    assert main(["run", str(path), "-o", str(tmp_path / "out"), "-q"]) == 0
+    got = report(tmp_path / "out")
+    assert got.dtype.names == ("time", "M_cl0", "M_cl1", "M_cl2", "2_P_tetR")
+    k = Kernel(compile_model(tmp_path / "repressilator.cellml", parameters=["parameters/efficiency"]))
+    t = np.linspace(0, 100, 201)
+    for i, value in enumerate((15.0, 20.0, 25.0)):
+        r = simulate(k, t0=0.0, t_end=100.0, t_eval=t, parameters={"parameters/efficiency": value}, backend="cvode")
+        assert np.allclose(got[f"M_cl{i}"], r["M_cl/M_cl"], rtol=1e-15, atol=0)
+    assert not np.allclose(got["M_cl0"], got["M_cl2"], rtol=1e-2)
+    header = (tmp_path / "out" / "experiment.sedml" / "report.csv").read_text().splitlines()[0]
+    assert header == "time,M_cl[0],M_cl[1],M_cl[2],2 P_tetR"
+
+
 def test_what_cannot_run_is_refused_or_logged(tmp_path, capsys):
     path = folder(tmp_path, sedml(algorithm="KISAO:0000030"))
     assert main(["run", str(path), "-o", str(tmp_path / "out")]) == 2
@@ -127,13 +154,13 @@ def test_what_cannot_run_is_refused_or_logged(tmp_path, capsys):
     path.write_text(sedml())
     assert main(["run", str(path), "-o", str(tmp_path / "out")]) == 2
     assert "the model file 'repressilator.cellml' is not there" in capsys.readouterr().err
-    repeated = ('<repeatedTask id="scan" range="r" resetModel="true"><listOfRanges><uniformRange id="r" start="1" '
+    repeated = ('<repeatedTask id="scan" range="r" resetModel="false"><listOfRanges><uniformRange id="r" start="1" '
                 'end="2" numberOfPoints="2" type="linear"/></listOfRanges><listOfSubTasks><subTask order="1" '
                 'task="task"/></listOfSubTasks></repeatedTask>')
     path = folder(tmp_path, sedml(extra_tasks=repeated))
     assert main(["run", str(path), "-o", str(tmp_path / "out2")]) == 0
     out = capsys.readouterr().out
-    assert "task scan: SKIPPED (a repeatedTask: not executed by myoforge yet)" in out
+    assert "task scan: SKIPPED (resetModel=\"false\" (each iteration continuing from the last) is not run" in out
     assert "status: SKIPPED" in (tmp_path / "out2" / "log.yaml").read_text()
 
 

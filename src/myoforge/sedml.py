@@ -13,7 +13,9 @@ What is read (with libSED-ML and libCOMBINE, the field's libraries: ``pip instal
   CVODE (KISAO_0000019) and LSODA (KISAO_0000088), with their relative and absolute tolerances
   (KISAO_0000209, KISAO_0000211), the maximum number of steps (KISAO_0000415) and the maximum step
   (KISAO_0000467). An unknown algorithm is refused with the list of those supported;
-- tasks (a model and a simulation); repeated tasks are not executed: the log says so;
+- tasks (a model and a simulation), and repeated tasks that scan variables over uniform or vector ranges
+  with ``setValue`` changes, resetting the model each iteration (a scan's data set is one column per
+  iteration); other repeated tasks are not executed, and the log says why;
 - data generators: math over task variables (``target`` XPath to a CellML variable, or the time symbol);
 - outputs: reports (CSV, one file per report) and 2D plots (PNG).
 
@@ -74,6 +76,7 @@ class Experiment:
     tasks: dict = field(default_factory=dict)         # id -> (model id, simulation id) or None (not runnable)
     skipped: dict = field(default_factory=dict)       # element id -> reason it is not executed
     skipped_tasks: list = field(default_factory=list)
+    repeated: dict = field(default_factory=dict)      # id -> {"values": [{name: value} per iteration], "subtasks"}
     generators: dict = field(default_factory=dict)    # id -> (formula, {variable id: (task, name or TIME)})
     labels: dict = field(default_factory=dict)        # data generator id -> its name (or id)
     outputs: list = field(default_factory=list)       # (kind, id, name, [(label, generator id) or (x, y)])
@@ -139,6 +142,13 @@ def read_sedml(path) -> Experiment:
                                      "end": s.getOutputEndTime(), "points": int(points),
                                      "backend": KISAO_BACKENDS[kisao], "options": options}
     for t in doc.getListOfTasks():
+        if t.getElementName() == "repeatedTask":
+            try:
+                ex.repeated[t.getId()] = _repeated(t, f"{path.name}: repeated task {t.getId()!r}", libsedml)
+            except SedmlError as exc:
+                ex.skipped[t.getId()] = str(exc).split(": ", 2)[-1]
+                ex.skipped_tasks.append(t.getId())
+            continue
         if t.getElementName() != "task":
             ex.skipped[t.getId()] = f"a {t.getElementName()}: not executed by myoforge yet"
             ex.skipped_tasks.append(t.getId())
@@ -168,6 +178,43 @@ def read_sedml(path) -> Experiment:
         else:
             ex.skipped[o.getId()] = f"a {kind} output: myoforge writes reports and 2D plots"
     return ex
+
+
+def _range_values(r, where):
+    kind = r.getElementName()
+    if kind == "uniformRange":
+        n = r.getNumberOfSteps() if r.isSetNumberOfSteps() else r.getNumberOfPoints()
+        if r.getType() == "log":
+            return list(np.geomspace(r.getStart(), r.getEnd(), int(n) + 1))
+        return list(np.linspace(r.getStart(), r.getEnd(), int(n) + 1))
+    if kind == "vectorRange":
+        return [float(v) for v in r.getValues()]
+    raise SedmlError(f"{where}: a {kind}: myoforge scans uniform and vector ranges")
+
+
+def _repeated(t, where, libsedml) -> dict:
+    """A parameter scan: the values of its changed variables at each iteration of its master range, and the
+    plain tasks it repeats (in order). Only scans that reset the model every iteration are run."""
+    if not t.getResetModel():
+        raise SedmlError(f"{where}: resetModel=\"false\" (each iteration continuing from the last) is not run "
+                         "by myoforge yet")
+    ranges = {r.getId(): _range_values(r, where) for r in t.getListOfRanges()}
+    master = ranges.get(t.getRangeId())
+    if master is None:
+        raise SedmlError(f"{where}: its range {t.getRangeId()!r} is not among its ranges")
+    if any(len(v) != len(master) for v in ranges.values()):
+        raise SedmlError(f"{where}: ranges of different lengths (functional ranges are not run yet)")
+    changes = []
+    for c in t.getListOfTaskChanges():
+        if c.getNumVariables():
+            raise SedmlError(f"{where}: a setValue that reads model variables is not run yet")
+        changes.append((variable_of(c.getTarget(), where), libsedml.formulaToL3String(c.getMath())))
+    values = []
+    for i in range(len(master)):
+        at = {rid: v[i] for rid, v in ranges.items()}
+        values.append({name: float(evaluate(formula, at)) for name, formula in changes})
+    subtasks = [st.getTask() for st in sorted(t.getListOfSubTasks(), key=lambda st: st.getOrder())]
+    return {"values": values, "subtasks": subtasks}
 
 
 # -- math over task variables -------------------------------------------------------------------------------
@@ -219,8 +266,9 @@ class TaskResult:
     columns: dict          # "component/variable" -> values at t
 
 
-def run_task(ex: Experiment, task_id: str, kernels: dict) -> TaskResult:
-    """Simulate one task with myoforge (the model compiled once per set of changed constants)."""
+def run_task(ex: Experiment, task_id: str, kernels: dict, extra: dict | None = None) -> TaskResult:
+    """Simulate one task with myoforge (the model compiled once per set of changed constants); ``extra``:
+    further variable values (a scan's iteration) over the model's own changes."""
     from myoforge.codegen import compile_model
     from myoforge.runtime import Kernel, simulate
 
@@ -230,6 +278,7 @@ def run_task(ex: Experiment, task_id: str, kernels: dict) -> TaskResult:
     if sim_id not in ex.simulations:
         raise SedmlError(f"task {task_id!r}: simulation {sim_id!r} is {ex.skipped.get(sim_id, 'not defined')}")
     source, values = ex.models[model_id]
+    values = {**values, **(extra or {})}
     sim = ex.simulations[sim_id]
     probe = kernels.get((source, ())) or Kernel(compile_model(source))
     kernels[(source, ())] = probe
@@ -257,7 +306,21 @@ def run(path, out, archive_name: str | None = None) -> dict:
     ex = read_sedml(path)
     log["skipped"] = dict(ex.skipped)
     results, kernels = {}, {}
-    for task_id in list(ex.tasks) + ex.skipped_tasks:
+    for task_id in list(ex.tasks) + list(ex.repeated) + ex.skipped_tasks:
+        if task_id in ex.repeated:
+            t0 = time.perf_counter()
+            try:
+                rep = ex.repeated[task_id]
+                first = rep["subtasks"][0]
+                if first not in ex.tasks:
+                    raise SedmlError(f"its sub-task {first!r} is not a plain task")
+                runs = [run_task(ex, first, kernels, extra) for extra in rep["values"]]
+                results[task_id] = runs
+                log["tasks"][task_id] = {"status": "SUCCEEDED", "seconds": round(time.perf_counter() - t0, 3),
+                                         "iterations": len(runs)}
+            except Exception as exc:  # noqa: BLE001
+                log["tasks"][task_id] = {"status": "FAILED", "reason": str(exc).splitlines()[0]}
+            continue
         if task_id not in ex.tasks:
             log["tasks"][task_id] = {"status": "SKIPPED", "reason": ex.skipped[task_id]}
             continue
@@ -280,21 +343,27 @@ def run(path, out, archive_name: str | None = None) -> dict:
             if task not in results:
                 raise SedmlError(f"data generator {gid!r}: task {task!r} did not run "
                                  f"({log['tasks'].get(task, {}).get('reason', 'not defined')})")
-            res = results[task]
-            if name is None:
-                values[vid] = res.t
-            elif name in res.columns:
-                values[vid] = res.columns[name]
-            else:
-                raise SedmlError(f"data generator {gid!r}: {name} is not a state, output or input of the kernel "
-                                 "(an algebraic variable must be compiled as an output)")
+            runs = results[task] if isinstance(results[task], list) else [results[task]]
+            cols = []
+            for res in runs:
+                if name is None:
+                    cols.append(res.t)
+                elif name in res.columns:
+                    cols.append(res.columns[name])
+                else:
+                    raise SedmlError(f"data generator {gid!r}: {name} is not a state, output or input of the kernel "
+                                     "(an algebraic variable must be compiled as an output)")
+            values[vid] = cols[0] if not isinstance(results[task], list) else np.array(cols)
         data[gid] = evaluate(formula, values)
         return data[gid]
 
     for kind, oid, name, items in ex.outputs:
         try:
             if kind == "report":
-                cols = [(label, generator(gid)) for label, gid in items]
+                cols = []
+                for label, gid in items:  # a scan's data set is one column per iteration: label[0], label[1], ...
+                    v = np.asarray(generator(gid))
+                    cols += [(label, v)] if v.ndim < 2 else [(f"{label}[{i}]", row) for i, row in enumerate(v)]
                 n = max(len(np.atleast_1d(c)) for _, c in cols)
                 table = np.column_stack([np.broadcast_to(c, (n,)) for _, c in cols])
                 np.savetxt(folder / f"{oid}.csv", table, delimiter=",", header=",".join(lab for lab, _ in cols),
@@ -307,7 +376,12 @@ def run(path, out, archive_name: str | None = None) -> dict:
 
                 fig, ax = plt.subplots(figsize=(7, 4))
                 for x, y, label in items:
-                    ax.plot(generator(x), generator(y), label=label)
+                    xs, ys = np.asarray(generator(x)), np.asarray(generator(y))
+                    if ys.ndim == 2:  # a scan: one line per iteration
+                        for i in range(len(ys)):
+                            ax.plot(xs[i] if xs.ndim == 2 else xs, ys[i], label=f"{label} [{i}]")
+                    else:
+                        ax.plot(xs, ys, label=label)
                 ax.set_xlabel(" / ".join(dict.fromkeys(ex.labels.get(x, x) for x, _, _ in items)))
                 ax.set_ylabel(" / ".join(dict.fromkeys(ex.labels.get(y, y) for _, y, _ in items)))
                 ax.set_title(name)
