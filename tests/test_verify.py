@@ -173,3 +173,29 @@ def test_the_worked_example_in_docs_verify_md_runs_as_written(tmp_path):
     assert "shorten_fast.cellml: ok" in outputs[2]
     assert "shorten_fast.cellml: FAILED" in outputs[4] and outputs[4].rstrip().endswith("\n1")
     assert (tmp_path / "worst.png").exists() and (tmp_path / "refs" / "shorten_fast.npz").exists()
+
+
+def test_a_file_libcellml_analyses_only_after_myoforges_repairs_and_the_fallback_integrator(tmp_path, monkeypatch):
+    """An initial value on the time variable (5 corpus files): libCellML parses the file but its analyser
+    refuses it; the reference then reads myoforge's repaired text and says so. A segment SciPy's Radau cannot
+    integrate goes to LSODA at the same tolerances, named in the settings."""
+    import scipy.integrate
+
+    model = tmp_path / "pulse_t0.cellml"
+    model.write_text(PULSE.replace('<variable name="t" units="ms"/>', '<variable name="t" units="ms" initial_value="0"/>'))
+    real = scipy.integrate.solve_ivp
+
+    def radau_fails_after_1(fun, span, y0, method="RK45", **kw):
+        if method == "Radau" and span[0] >= 1.0:
+            sol = real(fun, span, y0, method=method, **kw)
+            sol.status, sol.message = -1, "Required step size is less than spacing between numbers."
+            return sol
+        return real(fun, span, y0, method=method, **kw)
+
+    monkeypatch.setattr(scipy.integrate, "solve_ivp", radau_fails_after_1)
+    ref = make_reference(model, 20.0, points=11)
+    assert "after myoforge's lenient repairs" in ref.how and "Radau failed on 2 segment(s), integrated with LSODA" in ref.how
+    assert ref.settings["fallbacks"] == [[1.0, 1.5, "LSODA"], [1.5, 20.0, "LSODA"]]
+    assert np.allclose(ref.states[:, 0], pulse_exact(ref.t), rtol=1e-7, atol=1e-10)
+    with pytest.raises(VerifyError, match=r"SciPy failed .* \(Radau: Required step size"):
+        make_reference(model, 20.0, points=11, fallback=False)

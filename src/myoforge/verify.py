@@ -73,8 +73,9 @@ def _install_nlasolver() -> None:
         sys.modules["nlasolver"] = mod
 
 
-def _libcellml_model(path: Path):
-    """A flattened libCellML model of ``path``, and how it was read ("as it is" or "after myoforge's repairs")."""
+def _libcellml_model(path: Path, repaired: bool = False):
+    """A flattened libCellML model of ``path``, and how it was read ("as it is" or "after myoforge's repairs";
+    ``repaired``: go through the repairs whether or not libCellML can parse the file as it is)."""
     import libcellml
 
     def parse(text):
@@ -85,7 +86,7 @@ def _libcellml_model(path: Path):
         return model, errors
 
     text = path.read_text(errors="replace")
-    model, errors = parse(text)
+    model, errors = (None, ["repairs asked for"]) if repaired else parse(text)
     how = "parsed by libCellML as it is"
     if errors or model is None:
         from myoforge.codegen.errors import CodegenError
@@ -120,17 +121,31 @@ class LibcellmlPython:
     def __init__(self, model, name: str = ""):
         import libcellml
 
+        def analyse(m):
+            analyser = libcellml.Analyser()
+            analyser.analyseModel(m)
+            errs = [analyser.issue(i).description() for i in range(analyser.issueCount())
+                    if analyser.issue(i).level() == libcellml.Issue.Level.ERROR]
+            return analyser.analyserModel(), errs
+
         if isinstance(model, (str, os.PathLike)):
             path = Path(model)
             self.name = name or path.name
             model, self.how_read = _libcellml_model(path)
+            am, errors = analyse(model)
+            if (errors or not am.isValid()) and self.how_read.endswith("as it is"):
+                # a defect the analyser refuses and myoforge's repairs fix (e.g. an initial value on the time
+                # variable): the repaired text, said so in the reference's how-string
+                try:
+                    model2, how2 = _libcellml_model(path, repaired=True)
+                    am2, errors2 = analyse(model2)
+                except VerifyError:
+                    am2, errors2 = am, errors
+                if not errors2 and am2.isValid():
+                    model, self.how_read, am, errors = model2, how2, am2, errors2
         else:
             self.name, self.how_read = name or model.name(), "given as a libCellML model"
-        analyser = libcellml.Analyser()
-        analyser.analyseModel(model)
-        errors = [analyser.issue(i).description() for i in range(analyser.issueCount())
-                  if analyser.issue(i).level() == libcellml.Issue.Level.ERROR]
-        am = analyser.analyserModel()
+            am, errors = analyse(model)
         if errors or not am.isValid():
             raise VerifyError(f"{self.name}: libCellML's analyser refuses the model: "
                                  f"{errors[0] if errors else am.typeAsString(am.type())}")
@@ -272,9 +287,13 @@ def _fixed_zip_dates(data: bytes) -> bytes:
 
 
 def make_reference(model, duration: float, points: int = POINTS, values: dict | None = None,
-                   method: str = "Radau", rtol: float = REFERENCE_RTOL, atol: float = REFERENCE_ATOL) -> Reference:
+                   method: str = "Radau", rtol: float = REFERENCE_RTOL, atol: float = REFERENCE_ATOL,
+                   fallback: bool = True) -> Reference:
     """The reference trace of ``model`` over ``[0, duration]`` (its own time units) at ``points`` equally spaced
-    times, with ``values`` ({"component/variable": value}: constants, or initial states) changed."""
+    times, with ``values`` ({"component/variable": value}: constants, or initial states) changed.
+
+    ``fallback``: a segment on which ``method`` fails is integrated with SciPy's other stiff methods (LSODA,
+    then BDF) at the same tolerances; the settings and the how-string name every segment that needed it."""
     import libcellml
     import scipy
     from scipy.integrate import solve_ivp
@@ -304,14 +323,22 @@ def make_reference(model, duration: float, points: int = POINTS, values: dict | 
     y = m.y0.copy()
     states[0] = y
     eps = EDGE * max(float(duration), 1.0)
+    fallbacks = []
     for a, b in zip(edges[:-1], edges[1:]):
         inside = t[(t > a) & (t <= b)]
         ask = inside if len(inside) and inside[-1] == b else np.append(inside, b)
         m.clip = (a + min(eps, (b - a) / 4), b - min(eps, (b - a) / 4))
-        sol = solve_ivp(m.rates, (a, b), y, method=method, rtol=rtol, atol=atol, t_eval=ask)
-        if sol.status != 0 or not np.all(np.isfinite(sol.y)):
-            raise VerifyError(f"{model}: SciPy {method} failed on libCellML's generated code in [{a:g}, {b:g}]: "
-                                 f"{sol.message}")
+        tried = []
+        for how_ in [method] + ([x for x in ("LSODA", "BDF") if x != method] if fallback else []):
+            sol = solve_ivp(m.rates, (a, b), y, method=how_, rtol=rtol, atol=atol, t_eval=ask)
+            if sol.status == 0 and np.all(np.isfinite(sol.y)):
+                break
+            tried.append(f"{how_}: {sol.message}")
+        else:
+            raise VerifyError(f"{model}: SciPy failed on libCellML's generated code in [{a:g}, {b:g}] "
+                              f"({'; '.join(tried)})")
+        if tried:
+            fallbacks.append([float(a), float(b), how_])
         if len(inside):
             i0 = int(np.searchsorted(t, inside[0]))
             states[i0:i0 + len(inside)] = sol.y[:, :len(inside)].T
@@ -320,9 +347,13 @@ def make_reference(model, duration: float, points: int = POINTS, values: dict | 
     settings = {"format": FORMAT, "model": model.name, "sha256": _sha256(model), "duration": float(duration),
                 "points": int(points), "constants": constants, "initial": initial, "method": method, "rtol": rtol, "atol": atol,
                 "breakpoints": len(edges) - 2, "libcellml": libcellml.versionString(), "scipy": scipy.__version__}
+    if fallbacks:
+        settings["fallbacks"] = fallbacks
     how = (f"libCellML {libcellml.versionString()} generated Python ({m.how_read}), SciPy {scipy.__version__} "
            f"{method} rtol {rtol:g} atol {atol:g}, t in [0, {float(duration):g}] at {int(points)} points, cut at "
-           f"{len(edges) - 2} switch time(s) of the model")
+           f"{len(edges) - 2} switch time(s) of the model"
+           + (f"; {method} failed on {len(fallbacks)} segment(s), integrated with "
+              f"{', '.join(sorted({f[2] for f in fallbacks}))} instead" if fallbacks else ""))
     return Reference(t, states, m.state_names, settings, how)
 
 
