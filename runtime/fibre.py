@@ -573,7 +573,7 @@ class Fibre:
     def _node_failure(self, t_model, cell, Y, P, U, advice):
         """The IntegrationError of a failed batch step at column ``cell`` of (Y, P, U), naming the node, the
         state that went wrong and the intermediate behind it (the model re-evaluated at the node's state)."""
-        from .cell import culprit
+        from .checks import culprit
 
         t_ms = t_model * self.roles.time_factor
         node = cell
@@ -640,7 +640,7 @@ class Fibre:
         per-step samples after the diffusion step, refined by a parabola
         through the three rates around the maximum."""
         k, pr, dt = self.kernel, self.params, self.dt
-        from .cell import _check_number, _check_size
+        from .checks import check_number as _check_number, check_size as _check_size
 
         _check_number("duration", duration, positive=True)
         _check_number("dt_record", dt_record, positive=True)

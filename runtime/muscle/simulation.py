@@ -447,7 +447,7 @@ class WholeMuscle:
                  material: MuscleMaterial | None = None, t_phys: float = 100.0, duration: float = 500.0,
                  dt_mech: float = 1.0, processes: int = 1, tol: float = 1e-8, maxima: dict | None = None,
                  mpi: bool = False, attachments: str = "ends", murf_cache=None):
-        from ..cell import _check_number
+        from ..checks import check_number as _check_number
 
         _check_number("t_phys", t_phys, positive=True)
         _check_number("duration", duration, positive=True)
