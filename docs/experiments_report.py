@@ -1,7 +1,7 @@
 """docs/experiments.md from the finished runs of docs/experiments.py (one section per chapter-5 experiment).
 
 Every number in the report is computed here from the runs' force.csv and run.json; the thesis' numbers are
-quoted from its text (docs/experiments/*.toml, ``thesis``).  How forces are normalised is said where it
+quoted from its text (docs/experiments_prose.py, with whether and why each reproduces).  How forces are normalised is said where it
 matters (5.4).
 """
 from __future__ import annotations
@@ -11,6 +11,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+
+from experiments_prose import PROSE
 
 THESIS_R2 = {"5.2.2": {"2000 um": 0.9884, "1000 um": 0.9950, "500 um": 0.9958},
              "5.2.3": {"10 units": 0.9884, "30 units": 0.9967, "50 units": 0.9972}}
@@ -414,7 +416,7 @@ def write_report(studies, out, report, folder):
                   "cache of earlier runs)." + (f"  **Unfinished, shown as far as it ran:** {'; '.join(partial)} "
                                               "(run `python3 docs/experiments.py` again to continue it)." if partial else ""),
                   "",
-                  "**The thesis.** " + " ".join(study.thesis.split()), ""]
+                  "**The thesis.** " + " ".join(PROSE[study.section]["thesis"].split()), ""]
         if not rec:
             lines += ["**Ours.** Not run yet.", ""]
             continue
@@ -439,7 +441,7 @@ def write_report(studies, out, report, folder):
         extra = ANALYSES.get(study.section, lambda s, r: [])(study, rec)
         if extra:
             lines += extra + [""]
-        discussion = study.extra.get("discussion")
+        discussion = PROSE[study.section].get("discussion")
         if discussion:
             lines += ["**Does it reproduce?** " + " ".join(discussion.split()), ""]
     Path(report).write_text("\n".join(lines) + "\n")
