@@ -699,3 +699,25 @@ def test_a_fifo_or_a_binary_file_as_configuration_or_mesh_is_refused_not_read(tm
     run = subprocess.run([sys.executable, "-m", "myoforge", "compare-force", str(fifo), str(fifo)],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "is a FIFO" in run.stderr
+
+
+def test_the_simulation_tables_defaults_exist_once_and_the_docs_example_shows_them():
+    """SimulationConfig.value reads every default from run.DEFAULTS; the module docstring's example
+    configuration (what users copy) has the same values, so the two cannot drift apart."""
+    from myoforge._toml import tomllib
+    from myoforge.runtime.muscle import run as run_mod
+
+    doc = run_mod.__doc__
+    example = tomllib.loads(doc[doc.index("[activation]"):doc.index("Every value is checked")])
+    shown = 0
+    for table, defaults in run_mod.DEFAULTS.items():
+        for key, value in defaults.items():
+            assert key in run_mod._KEYS[table], (table, key)
+            if key in example.get(table, {}):
+                assert example[table][key] == value, (table, key)
+                shown += 1
+    assert shown >= 15
+    cfg = run_mod.SimulationConfig.from_dict({})
+    assert all(cfg.value(t, k) == v for t, d in run_mod.DEFAULTS.items() for k, v in d.items())
+    given = run_mod.SimulationConfig.from_dict({"protocol": {"duration_ms": 40.0, "t_phys_ms": 20.0}})
+    assert given.value("protocol", "duration_ms") == 40 and given.value("protocol", "drive") == "step_ramp"

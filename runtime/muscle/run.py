@@ -85,6 +85,19 @@ _KEYS = {
 }
 
 
+# Every default of the simulation tables, once: the configuration's readers ask SimulationConfig.value, and a
+# test checks that the module docstring's example shows these values. (The Mooney-Rivlin constants' defaults
+# are simulation.DEFAULT_C1/C2, the recruitment's are Recruitment's own.)
+DEFAULTS = {
+    "activation": {"mode": "physiological", "seed": 1},
+    "protocol": {"duration_ms": 500.0, "t_phys_ms": 100.0, "drive": "step_ramp", "vtu_every_ms": 10.0,
+                 "E_start": 0.0, "E_end": 1.0, "Kp": 0.01, "Ki": 0.1},
+    "mechanics": {"tol": 1e-8, "attachments": "ends", "sigma_active_MPa": 0.3, "sigma_passive_MPa": 0.3},
+    "murf": {"length_mm": 32.0, "dx_mm": 0.0625, "dt_ms": 0.01, "fast_model": "shorten_fast",
+             "slow_model": "shorten_slow", "processes": 1, "adaptive": False, "stimulus_step": "diffusion"},
+}
+
+
 @dataclass
 class SimulationConfig:
     activation: dict = field(default_factory=dict)
@@ -92,6 +105,10 @@ class SimulationConfig:
     mechanics: dict = field(default_factory=dict)
     murf: dict = field(default_factory=dict)
     source: str = "<dict>"
+
+    def value(self, table: str, key: str):
+        """The configured value, else the default (DEFAULTS)."""
+        return getattr(self, table).get(key, DEFAULTS[table][key])
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<dict>") -> "SimulationConfig":
@@ -122,7 +139,7 @@ class SimulationConfig:
                 out[k] = v
             setattr(cfg, table, out)
         a, p, m, f = cfg.activation, cfg.protocol, cfg.mechanics, cfg.murf
-        if a.get("mode", "physiological") not in ("physiological", "fes"):
+        if cfg.value("activation", "mode") not in ("physiological", "fes"):
             raise err("[activation] mode", f"must be 'physiological' or 'fes', got {a['mode']!r}")
         for key in ("RR", "Ge", "MFR_first", "MFR_last", "PFR_first"):
             if key in a and not a[key] > 0:
@@ -134,13 +151,13 @@ class SimulationConfig:
         for key in ("duration_ms", "t_phys_ms"):
             if key in p and not p[key] > 0:
                 raise err(f"[protocol] {key}", f"must be > 0, got {p[key]!r}")
-        duration, t_phys = p.get("duration_ms", 500.0), p.get("t_phys_ms", 100.0)
+        duration, t_phys = cfg.value("protocol", "duration_ms"), cfg.value("protocol", "t_phys_ms")
         if abs(t_phys - round(t_phys)) > 1e-9 or abs(duration / t_phys - round(duration / t_phys)) > 1e-9:
             raise err("[protocol] t_phys_ms", f"must be a whole number of ms that divides duration_ms ({duration:g}), "
                       f"got {t_phys:g}")
         if duration / 1.0 > 200000:
             raise err("[protocol] duration_ms", f"{duration:g} ms is more than 200 s of mechanics solves")
-        drive = p.get("drive", "step_ramp")
+        drive = cfg.value("protocol", "drive")
         if drive not in ("step_ramp", "ramp", "constant", "table", "closed_loop"):
             raise err("[protocol] drive", f"must be step_ramp, ramp, constant, table or closed_loop, got {drive!r}")
         if drive == "closed_loop":
@@ -185,7 +202,7 @@ class SimulationConfig:
             raise err("[protocol] table", "FES needs a frequency column: rows of [time ms, E, frequency Hz]")
         if "stimulus_step" in f and f["stimulus_step"] not in ("reaction", "diffusion"):
             raise err("[murf] stimulus_step", f"must be reaction or diffusion, got {f['stimulus_step']!r}")
-        if m.get("attachments", "ends") not in ("ends", "aponeurosis", "aponeurosis_and_origins"):
+        if cfg.value("mechanics", "attachments") not in ("ends", "aponeurosis", "aponeurosis_and_origins"):
             raise err("[mechanics] attachments", "must be ends, aponeurosis or aponeurosis_and_origins, got "
                       f"{m['attachments']!r}")
         for key in ("c1_MPa", "c2_MPa", "sigma_active_MPa", "sigma_passive_MPa", "tol"):
@@ -203,11 +220,11 @@ class SimulationConfig:
             from ..fibre import check_step_count
 
             try:
-                check_step_count(duration, f["dt_ms"], int(f.get("length_mm", 32.0) / f.get("dx_mm", 0.0625)) + 1,
+                check_step_count(duration, f["dt_ms"], int(cfg.value("murf", "length_mm") / cfg.value("murf", "dx_mm")) + 1,
                                  "dt_ms")
             except ValueError as exc:
                 raise err("[murf] dt_ms", str(exc)) from None
-        if f.get("length_mm", 32.0) / f.get("dx_mm", 0.0625) > 100000:
+        if cfg.value("murf", "length_mm") / cfg.value("murf", "dx_mm") > 100000:
             raise err("[murf] dx_mm", "more than 100000 MURF nodes: increase dx_mm")
         if "processes" in f and not f["processes"] >= 1:
             raise err("[murf] processes", f"must be >= 1, got {f['processes']!r}")
@@ -235,31 +252,32 @@ class SimulationConfig:
 
     # -- the objects the run needs ------------------------------------------------------------------------
     def duration(self) -> float:
-        return self.protocol.get("duration_ms", 500.0)
+        return self.value("protocol", "duration_ms")
 
     def t_phys(self) -> float:
-        return self.protocol.get("t_phys_ms", 100.0)
+        return self.value("protocol", "t_phys_ms")
 
     def drive(self):
         p = self.protocol
-        kind = p.get("drive", "step_ramp")
+        kind = self.value("protocol", "drive")
         hz = p.get("frequency_hz")
         if kind == "constant":
             return ConstantDrive(p["E"], hz)
         if kind == "closed_loop":
             rows = np.asarray(p["target"], dtype=float)
-            return ClosedLoopDrive(TargetTable(rows[:, 0], rows[:, 1]), Kp=p.get("Kp", 0.01), Ki=p.get("Ki", 0.1),
-                                   E_start=p.get("E_start", 0.0))
+            return ClosedLoopDrive(TargetTable(rows[:, 0], rows[:, 1]), Kp=self.value("protocol", "Kp"),
+                                   Ki=self.value("protocol", "Ki"), E_start=self.value("protocol", "E_start"))
         if kind == "table":
             rows = np.asarray(p["table"], dtype=float)
             return TableDrive(rows[:, 0], rows[:, 1], rows[:, 2] if rows.shape[1] == 3 else None)
-        ramp = Ramp(p.get("E_start", 0.0), p.get("E_end", 1.0), 0.0, self.duration(), hz)
+        ramp = Ramp(self.value("protocol", "E_start"), self.value("protocol", "E_end"), 0.0, self.duration(), hz)
         return ramp if kind == "ramp" else StepRamp(ramp, self.t_phys())
 
     def trains(self, n_units: int) -> FiringTrains:
         a = dict(self.activation)
-        mode = a.pop("mode", "physiological")
-        seed = a.pop("seed", 1)
+        mode, seed = self.value("activation", "mode"), self.value("activation", "seed")
+        a.pop("mode", None)
+        a.pop("seed", None)
         if "MFR_first" in a and "MFR_last" not in a:
             a["MFR_last"] = a["MFR_first"]
         try:
@@ -276,14 +294,15 @@ class SimulationConfig:
         f = self.murf
         models = {}
         for kind in ("fast", "slow"):
-            model = f.get(f"{kind}_model", f"shorten_{kind}")
+            model = self.value("murf", f"{kind}_model")
             if model.endswith(".cellml"):  # compiled (through the cache) by the code generator, in a child
                 model = compile_in_child(model, f.get(f"{kind}_roles"), where=f"{self.source}: [murf] {kind}_model",
                                          require_roles=("voltage", "stimulus", "crossbridge_a1", "crossbridge_a2"))
             models[kind] = model
-        return MurfSettings(length=f.get("length_mm", 32.0), dx=f.get("dx_mm", 0.0625), dt=f.get("dt_ms", 0.01),
-                            fast_model=models["fast"], slow_model=models["slow"], adaptive=f.get("adaptive", False),
-                            options={"stimulus_step": f.get("stimulus_step", "diffusion")})
+        return MurfSettings(length=self.value("murf", "length_mm"), dx=self.value("murf", "dx_mm"),
+                            dt=self.value("murf", "dt_ms"), fast_model=models["fast"], slow_model=models["slow"],
+                            adaptive=self.value("murf", "adaptive"),
+                            options={"stimulus_step": self.value("murf", "stimulus_step")})
 
     def material(self):
         from ..mechanics import MuscleMaterial
@@ -291,7 +310,8 @@ class SimulationConfig:
 
         m = self.mechanics
         return MuscleMaterial(c1=m.get("c1_MPa", DEFAULT_C1), c2=m.get("c2_MPa", DEFAULT_C2), A2_max=1.0,
-                              sigma_active=m.get("sigma_active_MPa", 0.3), sigma_passive=m.get("sigma_passive_MPa", 0.3),
+                              sigma_active=self.value("mechanics", "sigma_active_MPa"),
+                              sigma_passive=self.value("mechanics", "sigma_passive_MPa"),
                               crossbridges_total=2.0)
 
 
@@ -375,9 +395,9 @@ def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = Fals
     t_structure = time.perf_counter() - t0
     wm = WholeMuscle(structure, scfg.trains(len(structure.units)), murf=scfg.murf_settings(),
                      material=scfg.material(), t_phys=scfg.t_phys(), duration=scfg.duration(),
-                     processes=processes or scfg.murf.get("processes", 1), tol=scfg.mechanics.get("tol", 1e-8),
-                     mpi=mpi, attachments=scfg.mechanics.get("attachments", "ends"), murf_cache=murf_cache)
-    every = scfg.protocol.get("vtu_every_ms", 10.0)
+                     processes=processes or scfg.value("murf", "processes"), tol=scfg.value("mechanics", "tol"),
+                     mpi=mpi, attachments=scfg.value("mechanics", "attachments"), murf_cache=murf_cache)
+    every = scfg.value("protocol", "vtu_every_ms")
     series = ParaViewSeries(out / "series", wm, structure.fibres, every) if rank == 0 and every > 0 else None
     t1 = time.perf_counter()
     result = wm.run(checkpoint=out, resume=resume, progress=progress and rank == 0, keep_fields=True,
@@ -398,7 +418,7 @@ def simulate_muscle(config, out_dir, resume: bool = False, progress: bool = Fals
     import myoforge
 
     info = {"myoforge": getattr(myoforge, "__version__", "?"), "python": platform.python_version(),
-            "numpy": np.__version__, "seed": scfg.activation.get("seed", 1), "settings": result.settings,
+            "numpy": np.__version__, "seed": scfg.value("activation", "seed"), "settings": result.settings,
             "r2_poly6": r2, "peak_force_N": float(result.magnitude.max()),
             "final_force_N": float(result.magnitude[-1]), "grid_points_beyond_murf": result.beyond_murf,
             "grid_points": int(len(structure.fibres.x)), "fibres": int(len(structure.fibres)),
