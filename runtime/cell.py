@@ -464,7 +464,8 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
                 return rhs_k(min(max(t, lo), hi), yy, p, u, dydt)
 
             def jf(t, yy):
-                return jac_k(min(max(t, lo), hi), yy, p, u, jac)
+                tc = min(max(t, lo), hi)
+                return _finite_jacobian(jac_k(tc, yy, p, u, jac), rhs_k, tc, yy, p, u, atol_v)
         else:
             def set_inputs(t):
                 tc = min(max(t, lo), hi)
@@ -477,7 +478,8 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
                 return rhs_k(set_inputs(t), yy, p, u, dydt)
 
             def jf(t, yy):
-                return jac_k(set_inputs(t), yy, p, u, jac)
+                tc = set_inputs(t)
+                return _finite_jacobian(jac_k(tc, yy, p, u, jac), rhs_k, tc, yy, p, u, atol_v)
 
         k_end = out_k
         while k_end < len(t_eval) and t_eval[k_end] <= b:
@@ -528,6 +530,21 @@ def _integrate_lsoda(kernel, y, p, proto_list, edges, t_eval, rtol_v, atol_v, ma
         y = sol[-1].copy()
         progress.update(b - edges[0])
     return states_out, stats
+
+
+def _finite_jacobian(J, rhs, tc, y, p, u, atol):
+    """``J``, with each column that has a non-finite entry where the right-hand side is finite (a state at 0
+    under a fractional power: d sqrt(x)/dx at x = 0) replaced by a forward difference, as the CVODE backend
+    does (its step max(sqrt(eps) |y_j|, atol_j)); a finite J is returned as it is."""
+    if np.isfinite(J).all():
+        return J
+    f0 = rhs(tc, y, p, u, np.empty(len(y))).copy()
+    for j in np.flatnonzero(~np.isfinite(J).all(axis=0)):
+        inc = max(np.sqrt(np.finfo(float).eps) * abs(y[j]), float(np.broadcast_to(atol, (len(y),))[j]))
+        yp = np.array(y, dtype=float)
+        yp[j] += inc
+        J[:, j] = (rhs(tc, yp, p, u, np.empty(len(y))) - f0) / inc
+    return J
 
 
 def cvode_available() -> bool:

@@ -14,6 +14,7 @@
    Jacobian and its generated df/dp (CSC over the parameters), all
    sensitivities in one callback, re-initialised with the state at every edge
    (the edges are fixed times, so s is continuous across them). */
+#include <float.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -49,6 +50,11 @@ typedef struct {
     mf_lu_solve_batch_fn lu_solve;
     double *jl, *lu;
     long n_jac;
+    /* the Jacobian's repair where it is not finite: the absolute tolerances (the difference steps' floor),
+       scratch for one differenced column, and how many columns were differenced */
+    const double *atol;
+    double *fd_y, *fd_f;
+    long n_fd;
 } mf_data;
 
 int mf_cvode_has_sensitivities(void)
@@ -94,16 +100,39 @@ static int f_cb(sunrealtype t, N_Vector y, N_Vector ydot, void *user)
     return 0;
 }
 
+/* An analytic Jacobian entry that is not finite where the right-hand side is (a state at 0 under a
+   fractional power: d sqrt(x)/dx at x = 0, as in metabolic models that start from zero concentrations)
+   would stop the Newton iteration for good.  Its column is replaced by a forward difference of the
+   right-hand side, with CVODE's step max(sqrt(eps) |y_j|, atol_j); the other columns stay analytic. */
+static void repair_jacobian(mf_data *d, double tc, const double *y, const double *fy, double *jv)
+{
+    int n = d->n;
+    for (int k = 0; k < d->nnz; ++k) {
+        if (isfinite(jv[k])) continue;
+        int j = d->indices[k];
+        if (!d->fd_y) return;  /* no scratch: leave it to CVODE's own recovery */
+        memcpy(d->fd_y, y, sizeof(double) * n);
+        double inc = fmax(sqrt(DBL_EPSILON) * fabs(y[j]), d->atol ? d->atol[j] : 1e-8);
+        d->fd_y[j] += inc;
+        d->rhs(tc, d->fd_y, d->p, d->u, d->fd_f);
+        for (int i = 0; i < n; ++i)
+            for (int q = d->indptr[i]; q < d->indptr[i + 1]; ++q)
+                if (d->indices[q] == j) jv[q] = (d->fd_f[i] - fy[i]) / inc;
+        d->n_fd += 1;
+    }
+}
+
 static int jac_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J, void *user,
                   N_Vector t1, N_Vector t2, N_Vector t3)
 {
-    (void)fy; (void)t1; (void)t2; (void)t3;
+    (void)t1; (void)t2; (void)t3;
     mf_data *d = (mf_data *)user;
     sunindextype *ptr = SM_INDEXPTRS_S(J), *idx = SM_INDEXVALS_S(J);
     for (int i = 0; i <= d->n; ++i) ptr[i] = d->indptr[i];
     for (int k = 0; k < d->nnz; ++k) idx[k] = d->indices[k];
     double tc = set_inputs(d, t);
     d->jac(tc, N_VGetArrayPointer(y), d->p, d->u, SM_DATA_S(J));
+    repair_jacobian(d, tc, N_VGetArrayPointer(y), N_VGetArrayPointer(fy), SM_DATA_S(J));
     return 0;
 }
 
@@ -114,11 +143,12 @@ static int jac_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J, void *use
 static int linsys_cb(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix A, sunbooleantype jok,
                      sunbooleantype *jcur, sunrealtype gamma, void *user, N_Vector t1, N_Vector t2, N_Vector t3)
 {
-    (void)fy; (void)A; (void)t1; (void)t2; (void)t3;
+    (void)A; (void)t1; (void)t2; (void)t3;
     mf_data *d = (mf_data *)user;
     if (!jok) {
         double tc = set_inputs(d, t);
         d->jac(tc, N_VGetArrayPointer(y), d->p, d->u, d->jl);
+        repair_jacobian(d, tc, N_VGetArrayPointer(y), N_VGetArrayPointer(fy), d->jl);
         d->n_jac += 1;
         *jcur = SUNTRUE;
     } else {
@@ -209,7 +239,10 @@ int mf_cvode_solve(const mf_problem *pb, double *y, double *y_out, long stats[MF
     double *lu_store = NULL;
     int own_lu = pb->lu_factor && pb->lu_solve && pb->lu_nnz > 0;
     mf_data d = {pb->rhs, pb->jac, pb->inputs, pb->p, pb->u, 0.0, 0.0, pb->indptr, pb->indices, n, pb->nnz,
-                 pb->bad_y, pb->bad_t, pb->bad_count, sp, NULL, NULL, pb->lu_factor, pb->lu_solve, NULL, NULL, 0};
+                 pb->bad_y, pb->bad_t, pb->bad_count, sp, NULL, NULL, pb->lu_factor, pb->lu_solve, NULL, NULL, 0,
+                 pb->atol, NULL, NULL, 0};
+    double *fd_store = (double *)malloc(sizeof(double) * 2 * (size_t)(n > 0 ? n : 1));
+    if (fd_store) { d.fd_y = fd_store; d.fd_f = fd_store + n; }
     if (pb->bad_count) *pb->bad_count = 0;
     memset(stats, 0, sizeof(long) * MF_N_STATS);
     message[0] = '\0';
@@ -352,6 +385,7 @@ done:
         N_VDestroyVectorArray(ys, ns);
     }
     free(scratch);
+    free(fd_store);
     if (LS) SUNLinSolFree(LS);
     free(lu_store);
     if (A) SUNMatDestroy(A);

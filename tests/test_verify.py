@@ -199,3 +199,26 @@ def test_a_file_libcellml_analyses_only_after_myoforges_repairs_and_the_fallback
     assert np.allclose(ref.states[:, 0], pulse_exact(ref.t), rtol=1e-7, atol=1e-10)
     with pytest.raises(VerifyError, match=r"SciPy failed .* \(Radau: Required step size"):
         make_reference(model, 20.0, points=11, fallback=False)
+
+
+def test_a_model_whose_jacobian_is_infinite_at_its_initial_state_integrates_and_matches_the_reference():
+    """Chauhan et al. 2008 (Physiome corpus) starts every state at 0 under a square root: d sqrt(x)/dx is
+    infinite there, and CVODE stopped at t = 0 (CV_CONV_FAILURE, h = 1.5e-16, in the census). The
+    non-finite Jacobian columns are now forward differences (CVODE in C, LSODA in Python); the trace over
+    10 h matches the independent reference (libCellML's Python; Radau meets sqrt of a negative there, so
+    LSODA made it) on both backends."""
+    from myoforge.codegen import compile_model
+    from myoforge.runtime import Kernel, simulate
+
+    model = HERE / "models" / "chauhan_2008.cellml"
+    k = Kernel(compile_model(model))
+    y0 = k.initial_state(None)
+    J = k.module.jacobian_values(0.0, y0, k.parameters(), np.zeros(len(k.input_names)))
+    assert not np.isfinite(J).all() and np.isfinite(k.module.rhs(0.0, y0, k.parameters(), np.zeros(0))).all()
+    r = simulate(k, 1.0, dt_out=0.01, backend="cvode")          # the census' settings (rtol 1e-6, atol 1e-8)
+    assert r.stats["steps"] > 0 and np.isfinite(r.states).all()
+    ref = make_reference(model, 10.0, points=101)
+    assert "integrated with LSODA" in ref.how
+    for backend in ("cvode", "lsoda"):
+        c = verify(model, ref, rtol=1e-5, backend=backend)
+        assert c.passed, c.table()

@@ -330,7 +330,11 @@ def make_reference(model, duration: float, points: int = POINTS, values: dict | 
         m.clip = (a + min(eps, (b - a) / 4), b - min(eps, (b - a) / 4))
         tried = []
         for how_ in [method] + ([x for x in ("LSODA", "BDF") if x != method] if fallback else []):
-            sol = solve_ivp(m.rates, (a, b), y, method=how_, rtol=rtol, atol=atol, t_eval=ask)
+            try:
+                sol = solve_ivp(m.rates, (a, b), y, method=how_, rtol=rtol, atol=atol, t_eval=ask)
+            except (ValueError, ArithmeticError) as exc:  # the generated Python's math: sqrt/log of a negative
+                tried.append(f"{how_}: {type(exc).__name__}: {exc}")
+                continue
             if sol.status == 0 and np.all(np.isfinite(sol.y)):
                 break
             tried.append(f"{how_}: {sol.message}")
