@@ -188,15 +188,46 @@ class _Repairer:
                 continue
             yield (name.group(2) if name else ""), m.end(), end
 
+    def _equivalent_to_bvars(self) -> set:
+        """(component, variable) pairs that are the variable of integration: a ``<bvar>`` of some component's
+        math, or connected to one through the model's ``map_variables`` (time initialised in an environment
+        component and used as ``<bvar>`` in the components it is mapped into)."""
+        parent: dict = {}
+
+        def find(x):
+            while parent.setdefault(x, x) != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+
+        attr = r"""\b{}\s*=\s*(["'])(.*?)\1"""
+        for conn in re.finditer(r"<connection\b.*?</connection\s*>", self.masked, re.S):
+            mc = re.search(r"<map_components\b[^>]*>", conn.group(0))
+            if not mc:
+                continue
+            c1, c2 = (re.search(attr.format(a), mc.group(0)) for a in ("component_1", "component_2"))
+            if not (c1 and c2):
+                continue
+            for mv in re.finditer(r"<map_variables\b[^>]*>", conn.group(0)):
+                v1, v2 = (re.search(attr.format(a), mv.group(0)) for a in ("variable_1", "variable_2"))
+                if v1 and v2:
+                    parent[find((c1.group(2), v1.group(2)))] = find((c2.group(2), v2.group(2)))
+        bvars = set()
+        for comp, start, end in self.components():
+            for name in re.findall(r"<bvar\b[^>]*>\s*<ci\b[^>]*>\s*([^<\s]+)\s*</ci>", self.masked[start:end]):
+                bvars.add((comp, name))
+        roots = {find(b) for b in bvars}
+        return bvars | {x for x in list(parent) if find(x) in roots}
+
     def time_initial_values(self):
+        integrated = self._equivalent_to_bvars()
         for comp, start, end in self.components():
             body = self.masked[start:end]
-            vois = set(re.findall(r"<bvar\b[^>]*>\s*<ci\b[^>]*>\s*([^<\s]+)\s*</ci>", body))
             for v in re.finditer(r"<variable\b[^>]*>", body):
                 tag = v.group(0)
                 name = re.search(r"""\bname\s*=\s*(["'])(.*?)\1""", tag)
                 iv = re.search(r"""\s+initial_value\s*=\s*(["'])(.*?)\1""", tag)
-                if name and iv and name.group(2) in vois:
+                if name and iv and (comp, name.group(2)) in integrated:
                     s = start + v.start() + iv.start()
                     self.edit(s, start + v.start() + iv.end(), "", start + v.start(), "time-initial-value",
                               f"dropped initial_value=\"{iv.group(2)}\" of the variable of integration",

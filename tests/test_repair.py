@@ -58,6 +58,37 @@ def test_each_repair_is_needed_applied_and_reported_with_line(tmp_path, kind):
     assert [s.qname for s in ir.states] == ["c/x"]
 
 
+def test_an_initialised_time_connected_into_the_component_that_integrates_over_it(tmp_path):
+    """Time declared with initial_value="0" in an environment component and mapped into the component
+    whose math has it as <bvar> (Tong et al. 2011 and 2014, Thomas 2000 in the Physiome corpus): libcellml
+    refuses 'both a variable of integration and initialised'; the repair follows the connection."""
+    text = (HEAD +
+            '<component name="environment">\n  <variable name="time" units="second" initial_value="0" '
+            'public_interface="out"/>\n</component>\n'
+            '<component name="c">\n  <variable name="time" units="second" public_interface="in"/>\n'
+            '  <variable name="x" units="dimensionless" initial_value="2"/>\n'
+            '  <variable name="k" units="per_s" initial_value="0.5"/>\n'
+            f'  <math {MATHNS}>\n'
+            '    <apply><eq/><apply><diff/><bvar><ci>time</ci></bvar><ci>x</ci></apply>\n'
+            '      <apply><times/><apply><minus/><ci>k</ci></apply><ci>x</ci></apply></apply>\n'
+            '  </math>\n</component>\n'
+            '<connection><map_components component_1="environment" component_2="c"/>'
+            '<map_variables variable_1="time" variable_2="time"/></connection>\n'
+            '<units name="per_s"><unit units="second" exponent="-1"/></units>\n</model>\n')
+    f = tmp_path / "m.cellml"
+    f.write_text(text)
+    with pytest.raises(CellMLError, match="both a variable of integration and initialised"):
+        analyse_model(f, strict=True)
+    a = analyse_model(f)
+    notes = [str(w) for w in a.warnings if "repaired (time-initial-value)" in str(w)]
+    assert len(notes) == 1 and "environment" in notes[0] and 'dropped initial_value="0"' in notes[0]
+    m = compiled(f)
+    assert m.rhs(0.0, np.array([2.0]))[0] == pytest.approx(-1.0, rel=1e-15)
+    # a variable merely connected to something else is not touched: x keeps its initial value
+    new, _ = repair(text, str(f))
+    assert 'name="x" units="dimensionless" initial_value="2"' in new
+
+
 def test_e_notation_keeps_the_number(tmp_path):
     f = _decay(tmp_path)
     text = f.read_text().replace('<ci>k</ci></apply><ci>x</ci>',
