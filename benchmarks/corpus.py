@@ -261,7 +261,7 @@ def _category(tool: str, r: dict) -> str | None:
             return "integration failure"
         if o == "unsupported":
             return "analyser type"
-        if re.search(r"import", m, re.I) and re.search(r"not found|could not be resolved|missing|no such", m, re.I):
+        if re.search(r"unresolvable imports|imported file .* not found|imports could not be resolved", m):
             return "import unresolved"
         if re.search(r"could not parse|not well-formed|not a CellML|malformed|XML", m):
             return "parser error"
@@ -380,9 +380,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/corpus"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=120.0)
-    ap.add_argument("--only", default=",".join(TOOLS), help="tools to run, comma-separated")
+    ap.add_argument("--only", default=",".join(TOOLS),
+                    help="tools to run, comma-separated ('traces' with --traces N: the reference comparison alone)")
     ap.add_argument("--limit", type=int, default=None, help="the first N files only (a quick look)")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--reverse", action="store_true",
+                    help="take the files last to first (a second runner on the same --out meets the first halfway)")
     ap.add_argument("--traces", type=int, default=0, metavar="N",
                     help="also compare N of myoforge's simulated models (a fixed-seed sample; -1: all) with the "
                          "independent reference over a default span per time unit")
@@ -400,6 +403,8 @@ def main(argv=None) -> int:
             tar.extractall(tmp.name, filter="data")
         corpus = Path(tmp.name)
     files = sorted(corpus.rglob("*.cellml"))[:args.limit]
+    if args.reverse:
+        files = files[::-1]
     args.out.mkdir(parents=True, exist_ok=True)
     results, zero, walls = {}, {}, {}
     for tool in [t for t in TOOLS if t in args.only.split(",")]:
@@ -415,8 +420,10 @@ def main(argv=None) -> int:
             results[tool] = read_rows(args.out / f"{tool}.jsonl") if args.report_only else \
                 run_tool(tool, files, corpus, args.out, args.jobs, args.timeout)
         walls[tool] = time.perf_counter() - t0
-    if args.traces and "myoforge" in results:
-        ok = sorted(f for f, r in results["myoforge"].items() if r["outcome"] == "simulated")
+    if args.traces:  # myoforge's rows from this run, or from the file (--only traces: the traces alone)
+        mine = results.get("myoforge") or {**read_rows(args.out / "myoforge.jsonl"),
+                                           **read_rows(args.out / "myoforge.part.jsonl")}
+        ok = sorted(f for f, r in mine.items() if r["outcome"] == "simulated")
         current = {_relative(str(f), corpus): f for f in files}
         pool = [current[_relative(f, corpus)] for f in ok if _relative(f, corpus) in current]
         import random
