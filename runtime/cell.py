@@ -13,6 +13,7 @@ segment is the value the switch has there, whatever the integrator probes.
 """
 from __future__ import annotations
 
+import math
 import time as _time
 import warnings
 from typing import Mapping
@@ -536,7 +537,9 @@ def _finite_jacobian(J, rhs, tc, y, p, u, atol):
     """``J``, with each column that has a non-finite entry where the right-hand side is finite (a state at 0
     under a fractional power: d sqrt(x)/dx at x = 0) replaced by a forward difference, as the CVODE backend
     does (its step max(sqrt(eps) |y_j|, atol_j)); a finite J is returned as it is."""
-    if np.isfinite(J).all():
+    if math.isfinite(J.sum()):  # a NaN or an inf entry makes the sum non-finite (a cheap test, every evaluation)
+        return J
+    if np.isfinite(J).all():    # finite entries whose sum overflowed
         return J
     f0 = rhs(tc, y, p, u, np.empty(len(y))).copy()
     for j in np.flatnonzero(~np.isfinite(J).all(axis=0)):
