@@ -222,3 +222,47 @@ def test_a_model_whose_jacobian_is_infinite_at_its_initial_state_integrates_and_
     for backend in ("cvode", "lsoda"):
         c = verify(model, ref, rtol=1e-5, backend=backend)
         assert c.passed, c.table()
+
+
+SQRT_GROWTH = """<?xml version="1.0" encoding="UTF-8"?>
+<model xmlns="http://www.cellml.org/cellml/2.0#" name="sqrt_growth">
+  <units name="per_s"><unit units="second" exponent="-1"/></units>
+  <component name="c">
+    <variable name="t" units="second"/>
+    <variable name="x" units="dimensionless" initial_value="0"/>
+    <variable name="y" units="dimensionless" initial_value="0"/>
+    <variable name="k" units="per_s" initial_value="1"/>
+    <math xmlns="http://www.w3.org/1998/Math/MathML" xmlns:cellml="http://www.cellml.org/cellml/2.0#">
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>x</ci></apply>
+        <apply><times/><ci>k</ci><apply><minus/><cn cellml:units="dimensionless">1</cn>
+          <apply><power/><ci>x</ci><cn cellml:units="dimensionless">0.5</cn></apply></apply></apply></apply>
+      <apply><eq/><apply><diff/><bvar><ci>t</ci></bvar><ci>y</ci></apply>
+        <apply><times/><ci>k</ci><apply><minus/>
+          <apply><power/><ci>x</ci><cn cellml:units="dimensionless">0.5</cn></apply><ci>y</ci></apply></apply></apply>
+    </math>
+  </component>
+</model>
+"""
+
+
+def test_the_repaired_jacobian_column_is_the_forward_difference_in_closed_form(tmp_path):
+    """x' = 1 - sqrt(x), y' = sqrt(x) - y at x = y = 0: d/dx is -inf and +inf. The repaired column, with the
+    step atol_x, is (-1/sqrt(atol), 1/sqrt(atol)) exactly; the finite column (0, -1) stays analytic."""
+    from myoforge.codegen import compile_model
+    from myoforge.runtime import Kernel
+    from myoforge.runtime.cell import _finite_jacobian
+
+    path = tmp_path / "sqrt_growth.cellml"
+    path.write_text(SQRT_GROWTH)
+    k = Kernel(compile_model(path))
+    y, p, u = np.zeros(2), k.parameters(), np.zeros(0)
+    J = k.jacobian_sparse(k.module.jacobian_values(0.0, y, p, u)).toarray()
+    assert not np.isfinite(J[:, k.state_index("c/x")]).any()
+    atol = np.array([1e-8, 1e-6])
+    fixed = _finite_jacobian(J.copy(), k.module.rhs, 0.0, y, p, u, atol)
+    ix, iy = k.state_index("c/x"), k.state_index("c/y")
+    assert fixed[ix, ix] == pytest.approx(-1e4, rel=1e-12) and fixed[iy, ix] == pytest.approx(1e4, rel=1e-12)
+    assert fixed[ix, iy] == 0.0 and fixed[iy, iy] == -1.0
+    finite = k.jacobian_sparse(k.module.jacobian_values(0.0, np.array([0.25, 0.1]), p, u)).toarray()
+    assert _finite_jacobian(finite.copy(), k.module.rhs, 0.0, np.array([0.25, 0.1]), p, u, atol).tolist() == \
+        finite.tolist()
